@@ -22,7 +22,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
-        print("fluxcal: the desktop app is not built yet; it will open here on the simulated bench.")
+        print(
+            "fluxcal: the desktop app is not built yet; it will open here on the simulated bench."
+        )
         return 0
     parser.error(f"unknown command {args.command}")
     return 2
