@@ -1,0 +1,196 @@
+"""The procedure file: which steps run and with what parameters (TOML, SI units).
+
+Every key is optional; the defaults below are what ``fluxcal calibrate`` uses without
+``--procedure``. See ``resources/procedures/default.toml`` for the same defaults with comments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+from instruments.errors import ConfigError
+from instruments.tomlconfig import build, read_toml, to_plain
+
+STEPS = ("connect", "reference", "sweep", "noise", "azimuth")
+Direction = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ConnectStep:
+    enabled: bool = True
+    zero_field_s: float = 1.0  # average of the outputs with the coils at zero
+
+    def validate(self) -> None:
+        _positive("zero_field_s", self.zero_field_s)
+
+
+@dataclass(frozen=True)
+class ReferenceStep:
+    enabled: bool = True
+    field_t: float = 50e-6  # magnitude of each reference field
+    directions: Literal["axes", "axes+diagonals"] = "axes"  # +/-x, +/-y, +/-z (+ 8 diagonals)
+    extra_directions: tuple[Direction, ...] = ()  # more directions, lab frame, any length
+    settle_s: float = 1.0  # discarded after each change of field
+    average_s: float = 1.0  # averaged per state
+    solver: Literal["auto", "reversal", "lsq"] = "auto"  # auto: reversal for +/-axes, else lsq
+
+    def validate(self) -> None:
+        _positive("field_t", self.field_t)
+        if self.field_t > 1e-3:
+            raise ConfigError(f"field_t = {self.field_t} T is above 1 mT; give it in tesla.")
+        _positive("average_s", self.average_s)
+        _non_negative("settle_s", self.settle_s)
+        for d in self.extra_directions:
+            if sum(x * x for x in d) < 1e-12:
+                raise ConfigError("extra_directions holds a zero vector; give unit directions.")
+
+
+@dataclass(frozen=True)
+class SweepStep:
+    enabled: bool = True
+    frequency_hz: float = 0.125  # the paper's sweep frequency
+    amplitude_t: float = 100e-6  # peak field of the sine
+    periods: float = 2.0
+    setpoint_rate_hz: float = 50.0  # supply steps per second when there is no hardware AO
+    axes: tuple[str, ...] = ("x", "y", "z")
+
+    def validate(self) -> None:
+        _positive("frequency_hz", self.frequency_hz)
+        _positive("amplitude_t", self.amplitude_t)
+        if self.amplitude_t > 1e-3:
+            raise ConfigError(f"amplitude_t = {self.amplitude_t} T is above 1 mT; use tesla.")
+        if self.periods < 2:
+            raise ConfigError(f"periods = {self.periods}; the sweep needs at least 2 periods.")
+        if self.setpoint_rate_hz < 40:
+            raise ConfigError(
+                f"setpoint_rate_hz = {self.setpoint_rate_hz}; step the supply at >= 40 per second."
+            )
+        for a in self.axes:
+            if a not in ("x", "y", "z"):
+                raise ConfigError(f'axes holds {a!r}; use "x", "y" and "z".')
+
+
+@dataclass(frozen=True)
+class NoiseStep:
+    enabled: bool = True
+    duration_s: float = 120.0
+    resolution_hz: float = 0.05  # Welch bin width; 1 Hz is averaged over 0.9-1.1 Hz
+
+    def validate(self) -> None:
+        _positive("duration_s", self.duration_s)
+        _positive("resolution_hz", self.resolution_hz)
+        if self.duration_s * self.resolution_hz < 2:
+            raise ConfigError(
+                f"duration_s = {self.duration_s} s is too short for resolution_hz = "
+                f"{self.resolution_hz}; record at least {2 / self.resolution_hz:g} s."
+            )
+
+
+@dataclass(frozen=True)
+class AzimuthStep:
+    enabled: bool = True
+    step_deg: float = 10.0
+    span_deg: float = 360.0
+    settle_s: float = 0.5
+    average_s: float = 1.0
+
+    def validate(self) -> None:
+        _positive("step_deg", self.step_deg)
+        if not 0 < self.span_deg <= 360:
+            raise ConfigError(f"span_deg = {self.span_deg} must be in (0, 360].")
+        if self.span_deg / self.step_deg < 4:
+            raise ConfigError("the azimuth step needs at least 4 angles; lower step_deg.")
+        _positive("average_s", self.average_s)
+        _non_negative("settle_s", self.settle_s)
+
+    def angles_deg(self) -> list[float]:
+        """Return the stage angles in degrees; a full turn does not repeat 360 = 0."""
+        n = round(self.span_deg / self.step_deg)
+        if self.span_deg < 360:
+            n += 1
+        return [i * self.step_deg for i in range(n)]
+
+
+@dataclass(frozen=True)
+class Gates:
+    max_condition_number: float = 100.0  # of the reference fields' design
+    max_residual_ratio: float = 5.0  # fit residual rms against the noise of a state mean
+    max_noise_t_per_rthz: float = 200e-12  # at 1 Hz, each axis
+    max_field_spread_pct: float = 0.5  # std of |B| over the turn, % of its mean
+    max_readback_error_a: float = 5e-3  # |readback - setpoint| of the coil currents
+    max_heading_error_deg: float = 1.0  # after calibration, over the turn
+    saturation_margin: float = 0.98  # fraction of the DAQ range that counts as clipped
+
+    def validate(self) -> None:
+        for name in (
+            "max_condition_number",
+            "max_residual_ratio",
+            "max_noise_t_per_rthz",
+            "max_field_spread_pct",
+            "max_readback_error_a",
+            "max_heading_error_deg",
+        ):
+            _positive(name, getattr(self, name))
+        if not 0 < self.saturation_margin <= 1:
+            raise ConfigError(f"saturation_margin = {self.saturation_margin} must be in (0, 1].")
+
+
+@dataclass(frozen=True)
+class Procedure:
+    """The whole procedure."""
+
+    sensor_id: str = "fluxgate"
+    connect: ConnectStep = field(default_factory=ConnectStep)
+    reference: ReferenceStep = field(default_factory=ReferenceStep)
+    sweep: SweepStep = field(default_factory=SweepStep)
+    noise: NoiseStep = field(default_factory=NoiseStep)
+    azimuth: AzimuthStep = field(default_factory=AzimuthStep)
+    gates: Gates = field(default_factory=Gates)
+
+    def validate(self) -> None:
+        if len(self.sensor_id) > 200:
+            raise ConfigError("sensor_id is longer than 200 characters.")
+
+    def enabled_steps(self) -> list[str]:
+        """Return the names of the steps that run, in order."""
+        return [s for s in STEPS if getattr(self, s).enabled]
+
+    def with_steps(self, steps: list[str]) -> Procedure:
+        """Return a copy in which only ``steps`` (and connect) are enabled."""
+        unknown = [s for s in steps if s not in STEPS]
+        if unknown:
+            raise ConfigError(f"unknown step {unknown[0]!r}; the steps are {', '.join(STEPS)}.")
+        keep = {*steps, "connect"}
+        changes = {s: replace(getattr(self, s), enabled=s in keep) for s in STEPS}
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, object]:
+        """Return the procedure as plain data."""
+        return to_plain(self)  # type: ignore[no-any-return]
+
+
+def parse_procedure(data: dict[str, object], source: str = "procedure") -> Procedure:
+    """Validate a parsed procedure table; errors name the key."""
+    try:
+        return build(Procedure, data, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_procedure(path: str | Path | None) -> Procedure:
+    """Load a procedure TOML file (None: all defaults)."""
+    if path is None:
+        return Procedure()
+    return parse_procedure(read_toml(path, "procedure"), str(path))
+
+
+def _positive(name: str, value: float) -> None:
+    if not value > 0:
+        raise ConfigError(f"{name} = {value} must be positive.")
+
+
+def _non_negative(name: str, value: float) -> None:
+    if not value >= 0:
+        raise ConfigError(f"{name} = {value} must not be negative.")
