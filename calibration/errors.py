@@ -23,3 +23,7 @@ class GeometryError(CalibrationError):
 
 class SignalTooSmallError(CalibrationError):
     """The applied or measured signal does not rise above the noise."""
+
+
+class SchemaError(CalibrationError):
+    """A serialised result has the wrong schema string, or missing or unknown keys."""
