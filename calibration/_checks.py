@@ -155,6 +155,7 @@ def require_well_conditioned(
     offset_v: FloatArray | None = None,
     column_labels: Sequence[str] = LAB_LABELS,
     row_labels: Sequence[str] = OUTPUT_LABELS,
+    unit: str = "V/T",
     dead_ratio: float = 1.0e-3,
     parallel_deg: float = 5.0,
 ) -> float:
@@ -178,14 +179,14 @@ def require_well_conditioned(
     for i in np.flatnonzero(row_norm <= dead_ratio * row_norm.max()):
         level = "" if offset_v is None else f", it sits at {offset_v[i]:+.4g} V throughout"
         causes.append(
-            f"{row_labels[i]} barely responds to any field ({row_norm[i]:.3g} against "
-            f"{row_norm.max():.3g} for the strongest{level}): the axis looks dead, shorted or "
-            "saturated; check its wiring, its input range and the field amplitude"
+            f"{row_labels[i]} barely responds to any field ({row_norm[i]:.3g} {unit} against "
+            f"{row_norm.max():.3g} {unit} for the strongest{level}): the axis looks dead, "
+            "shorted or saturated; check its wiring, its input range and the field amplitude"
         )
     for j in np.flatnonzero(col_norm <= dead_ratio * col_norm.max()):
         causes.append(
-            f"no output responds to {column_labels[j]} ({col_norm[j]:.3g} against "
-            f"{col_norm.max():.3g}): check that this coil axis is connected and driven"
+            f"no output responds to {column_labels[j]} ({col_norm[j]:.3g} {unit} against "
+            f"{col_norm.max():.3g} {unit}): check that this coil axis is connected and driven"
         )
     cos_par = np.cos(np.radians(parallel_deg))
 

@@ -141,13 +141,13 @@ def axis_geometry(
     """
     m = as_array(m_v_per_t, "m_v_per_t", (3, 3))
     require_finite(m, "m_v_per_t")
-    s, n, direction, theta = _derived(m)
-    zero = np.flatnonzero(s == 0)
+    zero = np.flatnonzero(np.linalg.norm(m, axis=1) == 0)
     if zero.size:
         raise IllConditionedError(
             f"row {int(zero[0]) + 1} of M is zero: that axis has no sensing direction; "
             "check that it responds to the field"
         )
+    s, n, direction, theta = _derived(m)
     non_orth = np.abs(np.degrees(theta) - 90.0)
     worst = int(np.argmax(non_orth))
     sig_s = sig_dir = sig_theta = sig_worst = None
@@ -224,5 +224,6 @@ def virtual_axes(
         "K, the fit of the calibrated field B_cal = K B + c,",
         max_condition,
         row_labels=tuple(f"calibrated B{c}" for c in "xyz"),
+        unit="T/T",
     )
     return axis_geometry(fit.gain, fit.covariance, sensitivity_unit="T/T")
