@@ -294,6 +294,29 @@ def test_reversal_reported_sigma_matches_the_scatter(noise_known: bool) -> None:
     _scatter_check(fits, m)
 
 
+def test_reversal_residual_noise_is_unbiased_for_unequal_fields() -> None:
+    """With -B five times weaker than +B on x, the residual sum of squares has expectation
+    2.30 sigma^2, not 2 (the reversal estimator is no projection then); the code must use the
+    exact factor. The ratio reported / true variance, averaged over 1500 seeds x 3 outputs
+    (each ratio has relative sd ~1), has sd 1.5 %: 6 % is 4 sd, and a factor of 2 would be 15 %
+    off."""
+    rng = np.random.default_rng(1204)
+    m, o = random_sensor(rng)
+    plus = 40e-6 * np.eye(3)
+    minus = -40e-6 * np.diag([0.2, 1.0, 1.0])
+    sigma_v = 1e-4
+    clean_plus, clean_minus = m @ plus + o[:, None], m @ minus + o[:, None]
+    ratios = []
+    for _ in range(1500):
+        vp = clean_plus + rng.normal(0.0, sigma_v, (3, 3))
+        vm = clean_minus + rng.normal(0.0, sigma_v, (3, 3))
+        from_residuals = reversal(plus, vp, minus, vm).parameter_covariance
+        stated = reversal(plus, vp, minus, vm, sigma_v=[sigma_v] * 3).parameter_covariance
+        assert from_residuals is not None and stated is not None
+        ratios.extend(np.diag(from_residuals)[[0, 4, 8]] / np.diag(stated)[[0, 4, 8]])
+    assert abs(np.mean(ratios) - 1) < 0.06
+
+
 @pytest.mark.parametrize("noise_known", [True, False], ids=["sigma-given", "from-residuals"])
 def test_least_squares_reported_sigma_matches_the_scatter(noise_known: bool) -> None:
     rng = np.random.default_rng(1203)
