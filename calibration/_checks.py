@@ -45,6 +45,14 @@ def _shape_text(shape: Sequence[int | None]) -> str:
     return f"({inner},)" if len(shape) == 1 else f"({inner})"
 
 
+def shape_of(value: npt.ArrayLike) -> tuple[int, ...] | None:
+    """Return the shape ``value`` would have as an array, or None if it is ragged or not numeric."""
+    try:
+        return tuple(np.shape(value))
+    except (TypeError, ValueError):
+        return None
+
+
 def as_array(value: npt.ArrayLike, name: str, shape: Sequence[int | None]) -> FloatArray:
     """Return ``value`` as a new float64 array of ``shape`` (None: any length); else ShapeError."""
     try:

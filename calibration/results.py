@@ -19,7 +19,8 @@ What the mixin gives:
 - ``from_dict(d)``: checks the schema string and the keys (``SchemaError`` otherwise), and
   rebuilds each field from its type annotation: ``FloatArray`` (or ``X | None``) becomes a float64
   array again, a ``JsonResult`` subclass is rebuilt with its own ``from_dict``, ``tuple[...]``
-  becomes a tuple, ``float`` accepts the non-finite strings.
+  becomes a tuple, ``float`` accepts the non-finite strings, a ``Literal`` must be one of its
+  values.
 - ``to_json()`` / ``from_json(text)``: the same through ``json`` text (no file I/O here).
 - ``__post_init__`` copies every array field to a read-only float64 array, so a frozen result
   really cannot change. A subclass that defines its own ``__post_init__`` must call
@@ -149,7 +150,12 @@ def _decode(hint: object, value: object, where: str) -> Any:
             raise SchemaError(f"{where}: expected {len(args)} entries, got {len(value)}")
         pairs = enumerate(zip(args, value, strict=True))
         return tuple(_decode(a, v, f"{where}[{i}]") for i, (a, v) in pairs)
-    return value  # str, bool, Literal, dict of plain values
+    if origin is typing.Literal:
+        allowed = typing.get_args(hint)
+        if value not in allowed:
+            raise SchemaError(f"{where}: {value!r} is not one of {list(allowed)}")
+        return value
+    return value  # str, bool, dict of plain values
 
 
 class JsonResult:

@@ -13,6 +13,13 @@ residual covariance is used), and is taken independent when ``sigma_v`` is given
 
 Applied fields are taken as exact: their errors (coil constant, alignment of the coil axes) are
 systematic and do not appear in these covariances.
+
+Checks, in this order, each a ``CalibrationError`` subclass naming the axis and the threshold:
+shapes (``ShapeError``), NaN/inf (``NonFiniteError``), too few or coplanar fields
+(``GeometryError``, with the smallest singular value of the normalised field set), a singular or
+ill-conditioned M (``IllConditionedError``: cond(M) against ``max_condition``, and which output
+looks dead, shorted or saturated), and, when a noise estimate exists, a sensitivity known to
+worse than 1 / ``min_snr`` (``SignalTooSmallError``; the SNR is S_i / sigma(S_i)).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from calibration._checks import (
     require_snr,
     require_spanning,
     require_well_conditioned,
+    shape_of,
 )
 from calibration.errors import CalibrationError, GeometryError, IllConditionedError
 from calibration.results import FloatArray, JsonResult
@@ -275,8 +283,11 @@ def _check_signal(
 
 def _positive_sigma(sigma_v: npt.ArrayLike, n: int, name: str = "sigma_v") -> FloatArray:
     """Return sigma as (3, n), from (3,) (the same for every state) or (3, n)."""
-    arr = np.asarray(sigma_v, dtype=np.float64)
-    arr = as_array(arr, name, (3,) if arr.ndim == 1 else (3, n))
+    arr = (
+        as_array(sigma_v, name, (3, n))
+        if len(shape_of(sigma_v) or ()) == 2
+        else as_array(sigma_v, name, (3,))
+    )
     require_finite(arr, name)
     if np.any(arr <= 0):
         bad = sorted({OUTPUT_LABELS[i] for i in np.argwhere(arr <= 0)[:, 0]})
@@ -353,8 +364,8 @@ def paper_three_field(
 
 
 def _reference_diagonal(b_ref_t: npt.ArrayLike) -> FloatArray:
-    arr = np.asarray(b_ref_t, dtype=np.float64)
-    if arr.shape == (3, 3):
+    if shape_of(b_ref_t) == (3, 3):
+        arr = as_array(b_ref_t, "b_ref_t", (3, 3))
         require_finite(arr, "b_ref_t", LAB_LABELS)
         diag = np.diag(arr).copy()
         off = arr - np.diag(diag)
@@ -366,7 +377,7 @@ def _reference_diagonal(b_ref_t: npt.ArrayLike) -> FloatArray:
                 "axis; for fields in other directions use least_squares"
             )
     else:
-        diag = as_array(arr, "b_ref_t", (3,))
+        diag = as_array(b_ref_t, "b_ref_t", (3,))
         require_finite(diag, "b_ref_t", LAB_LABELS)
     zero = np.flatnonzero(diag == 0.0)
     if zero.size:

@@ -144,6 +144,10 @@ def test_transfer_result_round_trips_and_keeps_working() -> None:
         v = np.array([[0.1], [0.2], [0.3]])
         np.testing.assert_array_equal(back.calibrate(v), result.calibrate(v))
     assert _lsq_result().to_dict()["schema"] == "fluxcal.transfer/1"
+    data = _lsq_result().to_dict()
+    data["method"] = "magic"
+    with pytest.raises(SchemaError, match=r"TransferResult.method: 'magic' is not one of"):
+        TransferResult.from_dict(data)
 
 
 def test_axis_geometry_round_trips_and_schemas_do_not_mix() -> None:

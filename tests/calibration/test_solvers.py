@@ -390,6 +390,8 @@ def test_wrong_shapes_raise_shape_error() -> None:
         least_squares(np.eye(3, 6), np.eye(3, 6), weights=np.ones(5))
     with pytest.raises(ShapeError, match="real numeric array"):
         least_squares("not a field", np.eye(3, 6))
+    with pytest.raises(ShapeError, match="sigma_v must be a real numeric array"):
+        least_squares(np.eye(3, 6), np.eye(3, 6), sigma_v=[[1.0], [1.0, 2.0], 3.0])
 
 
 def test_non_finite_samples_name_the_array_axis_and_count() -> None:
