@@ -683,10 +683,13 @@ class VirtualBench:
     def _prune(self) -> None:
         """Drop history no future sample can need (before the read cursor, or before now)."""
         acq = self._acq
+        now = self._clock.now()
         if acq is not None:
-            horizon = acq.t0_s + acq.cursor / acq.rate_hz
+            # Samples older than the buffer will be lost, not generated: their history can go.
+            oldest_kept_s = now - (acq.buffer_samples + 2) / acq.rate_hz
+            horizon = max(acq.t0_s + acq.cursor / acq.rate_hz, oldest_kept_s)
         else:
-            horizon = self._clock.now()
+            horizon = now
         for history in (self._segments, self._placements):
             keep = 0
             for i, item in enumerate(history):
