@@ -344,6 +344,20 @@ class SimBench:
     coil: SimCoilSupply
     turntable: SimTurntable
 
+    def coil_limits(self, max_current_a: float, max_slew_a_per_s: float) -> None:
+        """Replace the coil driver by one with these software limits (A, A/s).
+
+        The current limit is capped at the scenario's supply rating (``coil.max_current_a``):
+        a bench file may ask for less than the supply can do, never for more.
+        """
+        ceiling = self.bench.scenario.coil.max_current_a
+        self.coil = SimCoilSupply(
+            self.bench,
+            max_current_a=min(max_current_a, ceiling),
+            max_slew_a_per_s=max_slew_a_per_s,
+            clock=self.clock,
+        )
+
     def close(self) -> None:
         """Switch the coil off safely and release every driver."""
         try:

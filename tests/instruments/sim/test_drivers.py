@@ -167,3 +167,16 @@ def test_sim_bench_is_a_context_manager_that_leaves_the_coil_off() -> None:
         bench = sim.bench
     assert bench.output_on() == (False, False, False)
     np.testing.assert_array_equal(bench.coil_setpoints_a(), np.zeros(3))
+
+
+def test_coil_limits_from_a_bench_file_replace_the_coil_driver() -> None:
+    sim = make_sim_bench()
+    sim.coil_limits(0.5, 1.0)
+    assert (sim.coil.max_current_a, sim.coil.max_slew_a_per_s) == (0.5, 1.0)
+    with pytest.raises(CoilLimitError, match="axis 2"):
+        sim.coil.set_currents(np.array([0.0, 0.0, 0.6]))
+    sim.coil_limits(5.0, 2.0)  # more than the 1 A supply can do: capped at its rating
+    assert sim.coil.max_current_a == 1.0
+    with pytest.raises(ConfigError, match="max_slew_a_per_s"):
+        sim.coil_limits(1.0, 0.0)
+    sim.close()
