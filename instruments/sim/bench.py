@@ -85,12 +85,13 @@ def saturate_t(u_t: Float64Array, linear_range_t: float) -> Float64Array:
     ``w = SATURATION_KNEE_FRACTION * L``: continuous with a continuous slope at ``L`` and tending
     to the saturation level ``L + w``.
     """
-    u = np.asarray(u_t, dtype=np.float64)
+    u = np.array(u_t, dtype=np.float64)
     knee_t = SATURATION_KNEE_FRACTION * linear_range_t
-    mag = np.abs(u)
-    over = np.maximum(mag - linear_range_t, 0.0)
-    soft = np.where(mag > linear_range_t, linear_range_t + knee_t * np.tanh(over / knee_t), mag)
-    return np.sign(u) * soft
+    over = np.abs(u) > linear_range_t
+    if np.any(over):
+        excess = np.abs(u[over]) - linear_range_t
+        u[over] = np.sign(u[over]) * (linear_range_t + knee_t * np.tanh(excess / knee_t))
+    return u
 
 
 def saturation_level_t(linear_range_t: float) -> float:
@@ -569,21 +570,27 @@ class VirtualBench:
             self._segments.append(segment)
         self._prune()
 
+    @staticmethod
+    def _spans(starts_s: list[float], t: Float64Array) -> list[tuple[int, int, int]]:
+        """Return (item, i0, i1): samples ``t[i0:i1]`` (sorted times) fall in history item."""
+        edges = np.searchsorted(t, np.asarray(starts_s[1:]), side="right")
+        bounds = [0, *(int(e) for e in edges), t.size]
+        return [
+            (k, bounds[k], bounds[k + 1]) for k in range(len(starts_s)) if bounds[k + 1] > bounds[k]
+        ]
+
     def _currents_at(self, t: Float64Array) -> Float64Array:
-        """Return the (3, n) coil currents at bench times ``t`` (n,)."""
+        """Return the (3, n) coil currents at sorted bench times ``t`` (n,)."""
         out = np.empty((3, t.size))
-        times = np.array([s.t_s for s in self._segments])
-        idx = np.clip(np.searchsorted(times, t, side="right") - 1, 0, None)
         on_mask = np.empty((3, t.size), dtype=bool)
-        for k in np.unique(idx):
-            sel = idx == k
-            seg = self._segments[int(k)]
+        for k, i0, i1 in self._spans([seg.t_s for seg in self._segments], t):
+            seg = self._segments[k]
             if self._tau_s > 0:
-                decay = np.exp(-np.maximum(t[sel] - seg.t_s, 0.0) / self._tau_s)
+                decay = np.exp(-np.maximum(t[i0:i1] - seg.t_s, 0.0) / self._tau_s)
             else:
-                decay = np.zeros(int(sel.sum()))
-            out[:, sel] = seg.target_a[:, None] + (seg.start_a - seg.target_a)[:, None] * decay
-            on_mask[:, sel] = np.array(seg.on)[:, None]
+                decay = np.zeros(i1 - i0)
+            out[:, i0:i1] = seg.target_a[:, None] + (seg.start_a - seg.target_a)[:, None] * decay
+            on_mask[:, i0:i1] = np.array(seg.on)[:, None]
         acq = self._acq
         if acq is not None and acq.ao_currents_a is not None:
             wave = acq.ao_currents_a
@@ -593,23 +600,20 @@ class VirtualBench:
             out = np.where(running[None, :], values * on_mask, out)
         return out
 
-    def _field_and_rotation(self, t: Float64Array, currents: Float64Array) -> Float64Array:
-        """Return the (3, n) field in the sensor frame at times ``t`` (n,)."""
-        times = np.array([p.t_s for p in self._placements])
-        idx = np.clip(np.searchsorted(times, t, side="right") - 1, 0, None)
+    def _field_in_sensor_frame(self, t: Float64Array, currents: Float64Array) -> Float64Array:
+        """Return the (3, n) field (T) the sensor sees at sorted times ``t`` (n,)."""
         b_sensor = np.empty((3, t.size))
-        for k in np.unique(idx):
-            sel = idx == k
-            p = self._placements[int(k)]
+        for k, i0, i1 in self._spans([p.t_s for p in self._placements], t):
+            p = self._placements[k]
             if p.site == "coil":
                 b_lab = (
-                    self._c @ currents[:, sel]
+                    self._c @ currents[:, i0:i1]
                     + self._ambient_t[:, None]
-                    + self._drift_t_per_s[:, None] * t[sel][None, :]
+                    + self._drift_t_per_s[:, None] * t[None, i0:i1]
                 )
+                b_sensor[:, i0:i1] = p.rotation.T @ b_lab
             else:
-                b_lab = np.repeat(self._earth_t[:, None], int(sel.sum()), axis=1)
-            b_sensor[:, sel] = p.rotation.T @ b_lab
+                b_sensor[:, i0:i1] = (p.rotation.T @ self._earth_t)[:, None]
         return b_sensor
 
     def _generate(self, acq: _Acquisition, first: int, n: int) -> Float64Array:
@@ -617,7 +621,7 @@ class VirtualBench:
         sc = self._scenario
         t = acq.t0_s + (first + np.arange(n, dtype=np.float64)) / acq.rate_hz
         currents = self._currents_at(t)
-        b_sensor = self._field_and_rotation(t, currents)
+        b_sensor = self._field_in_sensor_frame(t, currents)
         u_t = self._n @ b_sensor + acq.noise.generate(n)
         if "sensor-saturation" in self.faults:
             u_t = np.full_like(u_t, saturation_level_t(sc.sensor.linear_range_t))

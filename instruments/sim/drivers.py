@@ -31,6 +31,13 @@ DEFAULT_RAMP_STEP_S = 0.01
 _TERMINALS = ("differential", "rse", "nrse", "pseudodifferential")
 
 
+def _is_positive_number(value: object) -> bool:
+    """True for a finite int or float > 0 (bool excluded)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    return math.isfinite(value) and value > 0
+
+
 class SimDaq:
     """The virtual bench's DAQ: three AI channels, continuous, with hardware-timed AO.
 
@@ -99,7 +106,7 @@ class SimDaq:
         self._check_open()
         if self._bench.acquiring:
             raise DaqError("virtual DAQ: stop the acquisition before configuring it.")
-        if isinstance(rate_hz, bool) or not (math.isfinite(rate_hz) and rate_hz > 0):
+        if not _is_positive_number(rate_hz):
             raise ConfigError(f"rate_hz = {rate_hz!r} must be a positive number of samples/s.")
         if terminal not in _TERMINALS:
             raise ConfigError(
@@ -186,14 +193,14 @@ class SimCoilSupply:
     ) -> None:
         ceiling = bench.scenario.coil.max_current_a
         limit = ceiling if max_current_a is None else max_current_a
-        if isinstance(limit, bool) or not (math.isfinite(limit) and 0 < limit <= ceiling):
+        if not (_is_positive_number(limit) and limit <= ceiling):
             raise ConfigError(
                 f"max_current_a = {max_current_a!r} must be in (0, {ceiling}] A (the scenario's "
                 "coil.max_current_a)."
             )
-        if not (math.isfinite(max_slew_a_per_s) and max_slew_a_per_s > 0):
+        if not _is_positive_number(max_slew_a_per_s):
             raise ConfigError(f"max_slew_a_per_s = {max_slew_a_per_s!r} must be > 0 A/s.")
-        if not (math.isfinite(ramp_step_s) and ramp_step_s > 0):
+        if not _is_positive_number(ramp_step_s):
             raise ConfigError(f"ramp_step_s = {ramp_step_s!r} must be > 0 s.")
         self._bench = bench
         self._limit_a = float(limit)
@@ -250,7 +257,7 @@ class SimCoilSupply:
         self._check_open()
         target = self._checked(currents_a)
         slew = self._slew_a_per_s if slew_a_per_s is None else slew_a_per_s
-        if isinstance(slew, bool) or not (math.isfinite(slew) and 0 < slew):
+        if not _is_positive_number(slew):
             raise CoilLimitError(f"slew rate {slew!r} A/s must be > 0; nothing was applied.")
         if slew > self._slew_a_per_s * (1 + 1e-12):
             raise CoilLimitError(

@@ -37,7 +37,6 @@ MIN_AXES_DETERMINANT = 1e-3
 """The determinant of three unit axes below which they are taken as coplanar."""
 
 
-
 def _unit_rows(angles_deg: Mat3, key: str) -> Float64Array:
     """Return the (3, 3) normalised direction cosines of three (alpha, beta, gamma) rows."""
     cosines = np.cos(np.radians(np.asarray(angles_deg, dtype=np.float64)))
