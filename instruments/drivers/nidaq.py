@@ -9,8 +9,8 @@ Acquisition: one AI task, continuous sample clock, a PC buffer of ``buffer_s`` s
 "overwrite unread samples" mode so that an overrun is counted and the acquisition goes on. Each
 block is read with ``AnalogMultiChannelReader.read_many_sample`` into a freshly allocated (3, n)
 float64 array that the returned ``Block`` then owns. Sample ``k`` (counted from ``start()``) is
-stamped ``t_start + k / rate_hz``, with ``t_start`` read from the injected clock when the AI task
-has started.
+stamped ``t_start + k / rate_hz``: the sample clock fixes the spacing, and ``t_start`` is the
+injected clock's reading at the middle of the AI StartTask call.
 
 AO: an AO task armed with a digital start trigger on ``/<device>/ai/StartTrigger``, so that the
 waveform's first sample and the first AI sample share one hardware edge; ``stop()`` writes 0 V on
@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 import uuid
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 import grpc
 import nidaqmx
@@ -471,12 +471,14 @@ class NiDaq:
         if self._ao_pending is not None:
             self._arm_ao(*self._ao_pending)
             self._ao_pending = None
+        t_before_s = self._clock.now()
         try:
             self._call(f"start AI on {self._device}", self._ai_task.start)
         except BaseException:
             self._stop_ao()
             raise
-        self._t_start_s = self._clock.now()
+        # Sample 0 was taken while StartTask ran: the midpoint halves the worst-case error.
+        self._t_start_s = 0.5 * (t_before_s + self._clock.now())
         self._running = True
 
     def _arm_ao(self, wave: Float64Array, rate_hz: float) -> None:
@@ -578,7 +580,7 @@ class NiDaq:
         self._next_index += n
         return index, data
 
-    def _resume_after_overwrite(self, n: int, timeout_s: float, exc: Exception) -> None:
+    def _resume_after_overwrite(self, n: int, timeout_s: float, exc: Exception) -> NoReturn:
         """Count the overwritten samples, resume at the most recent ones, raise DaqOverflowError."""
         assert self._ai_task is not None and self._reader is not None
         stream = self._ai_task.in_stream
@@ -617,7 +619,7 @@ class NiDaq:
         elapsed_s = self._clock.now() - self._t_start_s
         return round(elapsed_s * self._rate_hz) - self._next_index
 
-    def _fail_on_fifo_overflow(self, exc: Exception, also: Exception | None = None) -> None:
+    def _fail_on_fifo_overflow(self, exc: Exception, also: Exception | None = None) -> NoReturn:
         lost = max(1, self._estimated_missing())
         self._lost += lost
         detail = f"{_first_line(str(exc))}" + (f"; resuming failed: {also}" if also else "")

@@ -138,12 +138,20 @@ class Bench(Protocol):
 
 
 class _Fault(Exception):
-    """A DAQmx error to send back; ``samps_read`` adds ni-samps-per-chan-read."""
+    """A DAQmx error to send back; ``samps_read`` / ``samps_written`` add their metadata."""
 
-    def __init__(self, code: int, detail: str = "", *, samps_read: int | None = None) -> None:
+    def __init__(
+        self,
+        code: int,
+        detail: str = "",
+        *,
+        samps_read: int | None = None,
+        samps_written: int | None = None,
+    ) -> None:
         self.code = code
         self.detail = detail
         self.samps_read = samps_read
+        self.samps_written = samps_written
         super().__init__(code, detail)
 
 
@@ -272,6 +280,8 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
             metadata = [("ni-error", str(fault.code))]
             if fault.samps_read is not None:
                 metadata.append(("ni-samps-per-chan-read", str(fault.samps_read)))
+            if fault.samps_written is not None:
+                metadata.append(("ni-samps-per-chan-written", str(fault.samps_written)))
             context.set_trailing_metadata(tuple(metadata))
             context.set_code(grpc.StatusCode.UNKNOWN)
             context.set_details(self._describe(fault))
@@ -457,8 +467,9 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
     def CreateAIVoltageChan(self, request: Any, context: Any) -> Any:
         def body() -> Any:
             task = self._task(request.task)
+            pairs = self._split_physical(request.physical_channel, task)
             terminal = _enum(request, "terminal_config")
-            terminal = _TERM_DIFF if terminal == _TERM_DEFAULT else terminal
+            terminal = _TERM_DIFF if terminal in (_TERM_DEFAULT, 0) else terminal
             if terminal not in (_TERM_DIFF, _TERM_RSE, _TERM_NRSE):
                 raise _Fault(
                     INVALID_ATTRIBUTE_VALUE,
@@ -474,7 +485,6 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
                     f"Maximum Value: {_AI_RANGES_V[-1]}\nMinimum Value: {-_AI_RANGES_V[-1]}\n\n"
                     f"Task Name: {task.name}",
                 )
-            pairs = self._split_physical(request.physical_channel, task)
             names = self._virtual_names(request.name_to_assign_to_channel, pairs)
             with task.lock:
                 for (_, chan), name in zip(pairs, names, strict=True):
@@ -497,6 +507,7 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
     def CreateAOVoltageChan(self, request: Any, context: Any) -> Any:
         def body() -> Any:
             task = self._task(request.task)
+            pairs = self._split_physical(request.physical_channel, task)
             range_v = _coerce_range_v(request.min_val, request.max_val, _AO_RANGES_V)
             if range_v is None or request.min_val >= request.max_val:
                 raise _Fault(
@@ -504,7 +515,6 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
                     f"Property: DAQmx_AO_Max\nRequested Value: {request.max_val}\n"
                     f"Maximum Value: {_AO_RANGES_V[-1]}\n\nTask Name: {task.name}",
                 )
-            pairs = self._split_physical(request.physical_channel, task)
             names = self._virtual_names(request.name_to_assign_to_channel, pairs)
             with task.lock:
                 for (_, chan), name in zip(pairs, names, strict=True):
@@ -833,7 +843,9 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
             task, attribute = self._task_attr(request)
             chan = self._chans(task, request.channel)[0]
             values = {
-                0x187F: 10100 if chan.kind == "ai" else 10102,  # ChanType: AI | AO voltage
+                0x187F: 10100 if chan.kind == "ai" else 10102,  # ChanType: AI | AO
+                0x0695: 10322,  # AI_MeasType: voltage
+                0x1108: 10322,  # AO_OutputType: voltage
                 0x1097: chan.terminal,  # AI_TermCfg
             }
             if attribute not in values:
@@ -984,6 +996,18 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
             return pb.SetReadAttributeInt32Response()
 
         return self._serve("SetReadAttributeInt32", context, pb.SetReadAttributeInt32Response, body)
+
+    def GetReadAttributeString(self, request: Any, context: Any) -> Any:
+        def body() -> Any:
+            task, attribute = self._task_attr(request)
+            if attribute != 0x1823:  # Read_ChannelsToRead: every channel of the task
+                raise self._unsupported(task, attribute)
+            names = flatten_channel_string([c.name for c in task.chans])
+            return pb.GetReadAttributeStringResponse(value=names)
+
+        return self._serve(
+            "GetReadAttributeString", context, pb.GetReadAttributeStringResponse, body
+        )
 
     def GetReadAttributeUInt32(self, request: Any, context: Any) -> Any:
         def body() -> Any:
@@ -1198,6 +1222,7 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
                     raise _Fault(
                         ATTRIBUTE_NOT_SUPPORTED,
                         f"Write needs an AO task.\n\nTask Name: {task.name}",
+                        samps_written=0,
                     )
                 values = np.asarray(request.write_array, dtype=np.float64)
                 n_chans = len(task.chans)
@@ -1206,6 +1231,7 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
                         INVALID_AO_DATA_WRITE,
                         f"Number of samples per channel: {n}; array holds {values.size} values "
                         f"for {n_chans} channels.\n\nTask Name: {task.name}",
+                        samps_written=0,
                     )
                 values = values[: n * n_chans]
                 if _enum(request, "data_layout") == _GROUP_BY_CHANNEL:
@@ -1221,6 +1247,7 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
                             f"Channel Name: {chan.name}\nData Requested: {data[row, k]}\n"
                             f"Sample Index: {k}\nMinimum Data Allowed: {chan.min_v}\n"
                             f"Maximum Data Allowed: {chan.max_v}\n\nTask Name: {task.name}",
+                            samps_written=0,
                         )
                 if task.timing == _SAMP_CLK_TIMING:
                     task.ao_data = np.array(data)
@@ -1315,10 +1342,19 @@ def serve_nidaqmx(
         ],
     )
     pb_grpc.add_NiDAQmxServicer_to_server(servicer, server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    try:
+        bound = server.add_insecure_port(f"{host}:{port}")
+    except RuntimeError as exc:  # grpc reports a failed bind this way
+        bound = 0
+        cause: Exception | None = exc
+    else:
+        cause = None
     if bound == 0:
         executor.shutdown(wait=False)
-        raise OSError(f"cannot listen on {host}:{port} for the emulated NI gRPC Device Server")
+        raise OSError(
+            f"cannot listen on {host}:{port} for the emulated NI gRPC Device Server (is the port "
+            "in use?); choose another port, or 0 for a free one"
+        ) from cause
     server.start()
     handle = NiDaqmxServer(server, bound, servicer, executor, host)
     return handle, bound
