@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import re
+import socket
 import string
 from collections.abc import Callable
 from typing import Any, Protocol, TypeVar
@@ -83,7 +84,7 @@ def open_link(
     if not baudrate > 0:
         raise ConfigError(f"baudrate = {baudrate} must be > 0.")
     try:
-        return serial.serial_for_url(
+        port = serial.serial_for_url(
             url,
             baudrate=baudrate,
             bytesize=serial.EIGHTBITS,
@@ -98,6 +99,22 @@ def open_link(
             f"could not open the link {url!r}: {exc}. Check the port name (/dev/ttyUSB0, COM3) "
             "or, for socket://HOST:PORT, that the instrument or emulator is listening."
         ) from exc
+    tune_socket(port)
+    return port
+
+
+def tune_socket(port: object) -> None:
+    """Switch Nagle's algorithm off on a socket:// link (a no-op for serial ports).
+
+    A command without a reply followed at once by a query is two small writes; with Nagle on,
+    the second waits for the peer's delayed ACK (about 40 ms on Linux) on every setpoint.
+    """
+    sock = getattr(port, "_socket", None)
+    if isinstance(sock, socket.socket):
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError as exc:
+            log.debug("TCP_NODELAY not set: %s", exc)
 
 
 def parse_error_entry(reply: str) -> tuple[int, str]:
@@ -252,15 +269,38 @@ class ScpiLink:
 
     def close(self) -> None:
         """Close the port (idempotent)."""
+        if self._release_socket():
+            # pyserial's socket:// close() would sleep 0.3 s "for quick reconnects"; a final
+            # close needs no pause.
+            self._port.is_open = False  # type: ignore[misc]
+            return
         try:
             self._port.close()
         except (serial.SerialException, OSError) as exc:
             log.warning("%s: closing the link failed: %s", self._name, exc)
 
+    def _release_socket(self) -> bool:
+        """Close a socket:// link's socket; True if there was one.
+
+        pyserial skips ``socket.close()`` when ``shutdown()`` fails (the peer already hung up),
+        leaking the socket, so the link closes it itself.
+        """
+        sock = getattr(self._port, "_socket", None)
+        if not isinstance(sock, socket.socket):
+            return False
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        sock.close()
+        self._port._socket = None  # type: ignore[attr-defined]
+        return True
+
     def _ensure_open(self, command: str) -> None:
         if not self._broken and self._port.is_open:
             return
         log.warning("%s: link lost, reopening it before %r", self._name, command)
+        self._release_socket()
         try:
             self._port.close()
         except (serial.SerialException, OSError):
@@ -272,6 +312,7 @@ class ScpiLink:
                 f"{self._name}: the link is down and reopening it failed ({exc}) before "
                 f"{command!r}. Check the cable, the power and the port."
             ) from exc
+        tune_socket(self._port)
         self._broken = False
         self._desync = False
 

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Protocol, Self
 
 import numpy as np
@@ -33,6 +34,8 @@ DEFAULT_SETTLE_S = 0.2
 DEFAULT_READBACK_TIMEOUT_S = 2.0
 DEFAULT_POLL_S = 0.05
 DEFAULT_RAMP_STEP_S = 0.05
+SAFE_OFF_ATTEMPTS = 3
+"""How often safe_off sends 0 A and output-off to an axis whose confirmation failed."""
 
 
 class CoilAxis(Protocol):
@@ -199,8 +202,10 @@ class ThreeAxisSupply:
     def safe_off(self) -> None:
         """Ramp every axis to 0 A and switch it off, axis by axis, working around failures.
 
-        Raises InstrumentError naming the axes left energised only when an axis could be
-        neither zeroed nor switched off; faults it worked around are logged.
+        A failed ramp step is followed by a direct step to 0 A; 0 A and output-off are sent up
+        to ``SAFE_OFF_ATTEMPTS`` times. Faults it worked around are logged; it raises
+        InstrumentError, naming each axis and its state, only for an axis it could not
+        confirm both at 0 A and off.
         """
         notes: dict[str, list[str]] = {ax.axis: [] for ax in self._axes}
         for ax in self._axes:
@@ -218,17 +223,10 @@ class ThreeAxisSupply:
             zeroed = ax.axis not in failed
             if not zeroed:
                 notes[ax.axis].append(f"ramp: {failed[ax.axis]}")
-                try:
-                    ax.set_current(0.0)  # a step to zero beats a coil left energised
-                    zeroed = True
-                except Exception as exc:  # noqa: BLE001 - keep going, report below
-                    notes[ax.axis].append(f"step to 0 A: {exc}")
-            try:
-                ax.set_output(False)
-                off = True
-            except Exception as exc:  # noqa: BLE001 - keep going, report below
-                notes[ax.axis].append(f"output off: {exc}")
-                off = False
+                # A step to zero beats a coil left energised; an absolute setpoint is safe to
+                # send again when its confirmation was lost.
+                zeroed = self._attempt(partial(ax.set_current, 0.0), "step to 0 A", notes[ax.axis])
+            off = self._attempt(partial(ax.set_output, False), "output off", notes[ax.axis])
             for note in notes[ax.axis]:
                 log.warning("%s: safe_off axis %s: %s", self._name, ax.axis, note)
             if not (zeroed and off):
@@ -241,6 +239,16 @@ class ThreeAxisSupply:
                 "Switch those outputs off at the supply by hand, then check the link. The "
                 "other axes are at 0 A and off."
             )
+
+    @staticmethod
+    def _attempt(action: Callable[[], None], what: str, notes: list[str]) -> bool:
+        for attempt in range(1, SAFE_OFF_ATTEMPTS + 1):
+            try:
+                action()
+                return True
+            except Exception as exc:  # noqa: BLE001 - keep going, report in safe_off
+                notes.append(f"{what} (attempt {attempt}): {exc}")
+        return False
 
     def close(self) -> None:
         """Close every channel's link (does not switch anything off; call safe_off first)."""

@@ -518,10 +518,8 @@ def test_safe_off_keeps_going_when_one_axis_is_dead_then_names_it() -> None:
         ("z", "SYST:ERR?", OK),
         ("x", "OUTP OFF", None),
         ("x", "SYST:ERR?", OK),
-        ("y", "CURR 0.000000", None),
-        ("y", "SYST:ERR?", TIMEOUT),
-        ("y", "OUTP OFF", None),
-        ("y", "SYST:ERR?", TIMEOUT),
+        *[("y", "CURR 0.000000", None), ("y", "SYST:ERR?", TIMEOUT)] * 3,
+        *[("y", "OUTP OFF", None), ("y", "SYST:ERR?", TIMEOUT)] * 3,
         ("z", "OUTP OFF", None),
         ("z", "SYST:ERR?", OK),
     ]
