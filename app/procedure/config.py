@@ -142,6 +142,7 @@ class Procedure:
     """The whole procedure."""
 
     sensor_id: str = "fluxgate"
+    datasheet_sensitivity_v_per_t: float = 3000.0  # only to choose the DAQ input range
     connect: ConnectStep = field(default_factory=ConnectStep)
     reference: ReferenceStep = field(default_factory=ReferenceStep)
     sweep: SweepStep = field(default_factory=SweepStep)
@@ -150,6 +151,7 @@ class Procedure:
     gates: Gates = field(default_factory=Gates)
 
     def validate(self) -> None:
+        _positive("datasheet_sensitivity_v_per_t", self.datasheet_sensitivity_v_per_t)
         if len(self.sensor_id) > 200:
             raise ConfigError("sensor_id is longer than 200 characters.")
 

@@ -1,0 +1,495 @@
+"""Turn step records into calibration.json and the arrays behind its plots.
+
+This is the one analysis: the live run and ``fluxcal analyze`` (session file or CSV) both call
+``analyze_records``, so they give the same numbers. It uses only the calibration core and the
+records; it knows nothing of the instruments that made them.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.signal import lfilter
+
+from app.procedure.config import Procedure
+from app.procedure.figures import (
+    AzimuthCurves,
+    Figures,
+    NoiseSpectrum,
+    ReferencePoints,
+    SweepCurve,
+)
+from app.procedure.recording import StepRecord
+from calibration import geometry, heading, noise, solvers, sweep
+from calibration.errors import CalibrationError
+
+SCHEMA = "fluxcal.calibration/1"
+AXIS_NAMES = ("x", "y", "z")
+PLOT_POINTS = 2000  # samples per sweep axis kept for the plots
+
+
+@dataclass
+class Analysis:
+    """calibration.json's content and the arrays behind the plots."""
+
+    calibration: dict[str, Any]
+    figures: Figures = field(default_factory=Figures)
+
+
+def gates_failed(calibration: dict[str, Any]) -> list[str]:
+    """Return the names of the quality gates that failed."""
+    return [g["name"] for g in calibration.get("gates", []) if not g["passed"]]
+
+
+def _gate(name: str, passed: bool, value: float, limit: float, reason: str) -> dict[str, Any]:
+    return {
+        "name": name,
+        "passed": bool(passed),
+        "value": _num(value),
+        "limit": _num(limit),
+        "reason": reason,
+    }
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _list(a: np.ndarray) -> list[Any]:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+def _angles_dict(thetas: np.ndarray) -> dict[str, float]:
+    return {"theta12": float(thetas[0]), "theta23": float(thetas[1]), "theta31": float(thetas[2])}
+
+
+def analyze_records(
+    records: dict[str, StepRecord], procedure: Procedure, meta: dict[str, Any]
+) -> Analysis:
+    """Analyse every recorded step; return calibration.json's dict and the plot data."""
+    from app.runner import software_version
+
+    cal: dict[str, Any] = {
+        "schema": SCHEMA,
+        "sensor_id": procedure.sensor_id,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "software_version": software_version(),
+    }
+    figures = Figures()
+    gates: list[dict[str, Any]] = []
+    table: list[dict[str, Any]] = []
+    g = procedure.gates
+
+    ref = records.get("reference")
+    if ref is None:
+        raise CalibrationError(
+            "no reference step was recorded, so there is no transfer matrix; run the reference "
+            "step (--steps reference,...)."
+        )
+    fields, means, sems = ref.state_means()
+    zero = records.get("connect")
+    zero_v = zero.state_means()[1][:, 0] if zero is not None and zero.states else None
+    labels = [s.label for s in ref.states]
+    sigma = _state_sigma(sems)
+    solver = procedure.reference.solver
+    is_axes = _is_plus_minus_axes(labels)
+    if solver == "auto":
+        solver = "reversal" if is_axes else "lsq"
+    if solver == "reversal":
+        if not is_axes:
+            raise CalibrationError(
+                "the reversal solver needs exactly the +/-x, +/-y, +/-z states; "
+                'use solver = "lsq" for other direction sets.'
+            )
+        ip = [labels.index(f"+{a}") for a in AXIS_NAMES]
+        im = [labels.index(f"-{a}") for a in AXIS_NAMES]
+        sig = None if sigma is None else np.concatenate([sigma[:, ip], sigma[:, im]], axis=1)
+        tr = solvers.reversal(fields[:, ip], means[:, ip], fields[:, im], means[:, im], sigma_v=sig)
+    else:
+        tr = solvers.least_squares(fields, means, sigma_v=sigma)
+    cal["method"] = tr.method
+    a = np.asarray(tr.transfer_matrix_t_per_v)
+    o = np.asarray(tr.offset_v)
+    m = np.asarray(tr.sensitivity_matrix_v_per_t)
+    geo = geometry.axis_geometry(m, tr.parameter_covariance)
+    cal["transfer_matrix_t_per_v"] = _list(a)
+    cal["offset_v"] = _list(o)
+    cal["sensitivity_v_per_t"] = _list(geo.sensitivity)
+    cal["direction_deg"] = _list(geo.direction_angles_deg)
+    cal["axis_angles_deg"] = _angles_dict(geo.inter_axis_angles_deg)
+    unc: dict[str, Any] = {}
+    if geo.sensitivity_sigma is not None:
+        unc["sensitivity_v_per_t"] = _list(geo.sensitivity_sigma)
+        unc["axis_angles_deg"] = _angles_dict(geo.inter_axis_angles_sigma_deg)
+        unc["direction_deg"] = _list(geo.direction_angles_sigma_deg)
+        unc["transfer_matrix_t_per_v"] = _list(tr.transfer_sigma_t_per_v)
+        unc["offset_v"] = _list(tr.offset_sigma_v)
+        unc["source"] = tr.noise_source
+    cal["uncertainty"] = unc
+    cal["condition_number"] = float(tr.condition_number)
+
+    # the paper's three-field method on the same data (+x, +y, +z; offsets from zero field)
+    plus = [labels.index(f"+{a}") for a in AXIS_NAMES] if is_axes else None
+    if plus is not None:
+        b_ref = np.array([fields[j, plus[j]] for j in range(3)])
+        paper = solvers.paper_three_field(b_ref, means[:, plus], offset_v=zero_v)
+        paper_geo = geometry.axis_geometry(paper.sensitivity_matrix_v_per_t)
+        cal["paper_method"] = {
+            "transfer_matrix_t_per_v": _list(paper.transfer_matrix_t_per_v),
+            "offset_v": _list(paper.offset_v),
+            "axis_angles_deg": _angles_dict(paper_geo.inter_axis_angles_deg),
+        }
+
+    residual = means - (m @ fields + o[:, None])
+    figures.reference = ReferencePoints(labels, fields, means, residual)
+    gates.append(
+        _gate(
+            "condition number",
+            tr.condition_number <= g.max_condition_number,
+            tr.condition_number,
+            g.max_condition_number,
+            f"cond(M) = {tr.condition_number:.3g} (limit {g.max_condition_number:g}); a large "
+            "value means a weak or dead axis or nearly parallel axes",
+        )
+    )
+    gates.append(_residual_gate(fields, means, sigma, g.max_residual_ratio))
+    gates.append(_readback_gate(records, g.max_readback_error_a))
+    gates.append(_saturation_gate(records, g.saturation_margin))
+
+    sweep_sens = None
+    srec = records.get("sweep")
+    check_b: list[np.ndarray] = []
+    check_v: list[np.ndarray] = []
+    if srec is not None and srec.states:
+        results = {}
+        taus: dict[str, float] = {}
+        for st in srec.states:
+            j = AXIS_NAMES.index(st.label)
+            v = srec.raw_v[:, st.start : st.stop]
+            commanded = srec.b_t[j, st.start : st.stop]
+            tau = estimate_tau_s(commanded, v, srec.rate_hz)
+            b_axis = coil_response(commanded, tau, srec.rate_hz)
+            taus[st.label] = tau
+            seen = np.zeros((3, b_axis.size))
+            seen[j] = b_axis
+            check_b.append(seen)
+            check_v.append(v)
+            r = sweep.analyze_sweep(
+                b_axis, v, st.label, frequency_hz=float(srec.attrs.get("frequency_hz", 0.125))
+            )
+            results[st.label] = r
+            step = max(1, b_axis.size // PLOT_POINTS)
+            lo, hi = r.linear_range_t
+            figures.sweep.append(
+                SweepCurve(
+                    st.label,
+                    b_axis[::step].copy(),
+                    v[:, ::step].copy(),
+                    np.asarray(r.slope_v_per_t),
+                    np.asarray(r.intercept_v),
+                    float(min(abs(lo), abs(hi))),
+                )
+            )
+        linear_limit = min(min(abs(x) for x in r.linear_range_t) for r in results.values())
+        if set(results) == set(AXIS_NAMES):
+            sweep_sens = np.array([results[a].slope_v_per_t[i] for i, a in enumerate(AXIS_NAMES)])
+        cal["sweep"] = {
+            "frequency_hz": float(srec.attrs.get("frequency_hz", 0.125)),
+            "axes": list(results),
+            "sensitivity_v_per_t": [
+                float(results[a].slope_v_per_t[AXIS_NAMES.index(a)]) for a in results
+            ],
+            "r_squared": [float(results[a].r_squared[AXIS_NAMES.index(a)]) for a in results],
+            "nonlinearity_pct": [
+                float(results[a].nonlinearity_pct[AXIS_NAMES.index(a)]) for a in results
+            ],
+            "linear_range_t": [list(map(float, results[a].linear_range_t)) for a in results],
+            "saturated": [bool(results[a].saturated) for a in results],
+            "coil_time_constant_s": [taus[a] for a in results],
+        }
+
+    # virtual (calibrated) axes, on data not used to find A: the sweeps, within their linear
+    # range, with the coil's settling accounted for
+    before_nonorth = float(geo.max_non_orthogonality_deg)
+    after_geo = None
+    if srec is not None and check_b:
+        b_all, v_all = np.concatenate(check_b, axis=1), np.concatenate(check_v, axis=1)
+        keep = np.linalg.norm(b_all, axis=0) <= linear_limit
+        try:
+            after_geo = geometry.virtual_axes(a, o, b_all[:, keep], v_all[:, keep])
+        except CalibrationError as exc:
+            after_geo = None
+            cal.setdefault("notes", []).append(f"no after-calibration axes: {exc}")
+    cal["nonorthogonality_deg"] = {
+        "before": before_nonorth,
+        "after": None if after_geo is None else float(after_geo.max_non_orthogonality_deg),
+    }
+
+    nrec = records.get("noise")
+    if nrec is not None and nrec.states:
+        st = nrec.states[0]
+        v = nrec.raw_v[:, st.start : st.stop]
+        nres = noise.noise_density(
+            v,
+            nrec.rate_hz,
+            np.abs(geo.sensitivity),
+            resolution_hz=float(nrec.attrs.get("resolution_hz", 0.05)),
+        )
+        cal["noise"] = {
+            "density_t_per_rthz_at_1hz": _list(nres.density_t_per_rthz_at_1hz),
+            "density_t_per_rthz_at_0p1hz": _maybe_list(nres.at_0p1hz.density_t_per_rthz),
+            "density_t_per_rthz_at_10hz": _maybe_list(nres.at_10hz.density_t_per_rthz),
+            "capture_s": float(nres.capture_s),
+            "averages": int(nres.n_averages),
+            "relative_sigma_at_1hz": _num(nres.at_1hz.relative_sigma or math.nan),
+        }
+        figures.noise = NoiseSpectrum(
+            np.asarray(nres.frequency_hz), np.asarray(nres.density_t_per_rthz), int(nres.n_averages)
+        )
+        worst = float(np.max(nres.density_t_per_rthz_at_1hz))
+        gates.append(
+            _gate(
+                "noise at 1 Hz",
+                worst <= g.max_noise_t_per_rthz,
+                worst,
+                g.max_noise_t_per_rthz,
+                f"worst axis {worst * 1e12:.1f} pT/sqrt(Hz) at 1 Hz "
+                f"(limit {g.max_noise_t_per_rthz * 1e12:.0f})",
+            )
+        )
+
+    arec = records.get("azimuth")
+    if arec is not None and arec.states:
+        _, amean, _ = arec.state_means()
+        angles = np.array([s.angle_deg for s in arec.states])
+        before_scale = sweep_sens if sweep_sens is not None else np.diag(m)
+        b_before = heading.field_before_t(amean, o, before_scale)
+        b_after = a @ (amean - o[:, None])
+        az = heading.analyze_azimuth(angles, b_before, b_after)
+        cal["azimuth"] = {
+            "step_deg": float(arec.attrs.get("step_deg", np.median(np.diff(angles)))),
+            "heading_error_deg": {
+                "before": float(az.heading_error_before_deg),
+                "after": float(az.heading_error_after_deg),
+            },
+            "field_magnitude_t": {
+                "before_mean": float(az.field_magnitude_before_mean_t),
+                "before_std": float(az.field_magnitude_before_std_t),
+                "after_mean": float(az.field_magnitude_after_mean_t),
+                "after_std": float(az.field_magnitude_after_std_t),
+            },
+        }
+        figures.azimuth = AzimuthCurves(
+            angles,
+            amean,
+            b_before,
+            b_after,
+            np.asarray(az.heading_before_deg),
+            np.asarray(az.heading_after_deg),
+        )
+        spread = 100 * az.field_magnitude_after_std_t / az.field_magnitude_after_mean_t
+        gates.append(
+            _gate(
+                "|B| constant over the turn",
+                spread <= g.max_field_spread_pct,
+                spread,
+                g.max_field_spread_pct,
+                f"|B| varies by {spread:.3f} % (std/mean) over {len(angles)} angles "
+                f"(limit {g.max_field_spread_pct:g} %)",
+            )
+        )
+        herr = float(az.heading_error_after_deg)
+        gates.append(
+            _gate(
+                "heading error",
+                herr <= g.max_heading_error_deg,
+                herr,
+                g.max_heading_error_deg,
+                f"calibrated heading deviates by at most {herr:.3f} deg from the stage "
+                f"(limit {g.max_heading_error_deg:g} deg)",
+            )
+        )
+        table += [
+            _row(
+                "Maximum response to the X-component of Earth's field",
+                f"{np.max(np.abs(amean[0])):.4f} V",
+                f"{np.max(np.abs(b_after[0])) * 1e6:.2f} uT",
+            ),
+            _row(
+                "Maximum response to the Y-component of Earth's field",
+                f"{np.max(np.abs(amean[1])):.4f} V",
+                f"{np.max(np.abs(b_after[1])) * 1e6:.2f} uT",
+            ),
+            _row(
+                "Averaged response to the Z-component of Earth's field",
+                f"{np.mean(amean[2]):.4f} V",
+                f"{np.mean(b_after[2]) * 1e6:.2f} uT",
+            ),
+        ]
+
+    sens_before = (
+        "n/a (no sweep)"
+        if sweep_sens is None
+        else ", ".join(f"{abs(s):.1f}" for s in sweep_sens) + " V/T"
+    )
+    table.insert(
+        0,
+        _row(
+            "Sensitivities X/Y/Z",
+            sens_before,
+            ", ".join(f"{s:.1f}" for s in geo.sensitivity) + " V/T",
+        ),
+    )
+    theta12 = float(geo.inter_axis_angles_deg[0])
+    after_12 = "n/a" if after_geo is None else f"{after_geo.inter_axis_angles_deg[0]:.3f} deg"
+    table.append(_row("Actual angle between X & Y", f"{theta12:.3f} deg", after_12))
+    table.append(
+        _row(
+            "Maximum non-orthogonality",
+            f"{before_nonorth:.3f} deg",
+            "n/a" if after_geo is None else f"{after_geo.max_non_orthogonality_deg:.4f} deg",
+        )
+    )
+    cal["table"] = table
+    cal["gates"] = gates
+    for key in ("bench", "identity"):
+        if key in meta:
+            cal[key] = meta[key]
+    return Analysis(cal, figures)
+
+
+MAX_TAU_S = 0.2
+
+
+def coil_response(b: np.ndarray, tau_s: float, rate_hz: float) -> np.ndarray:
+    """Return the field the sensor sees when the commanded ``b`` passes a first-order lag.
+
+    The supply and the coil's inductance make the current follow each setpoint step as
+    1 - exp(-t / tau); setpoints change on sample boundaries, so the discrete recursion
+    y[k] = y[k-1] + (1 - exp(-dt / tau)) (u[k] - y[k-1]) is exact.
+    """
+    if tau_s <= 0:
+        return b.copy()
+    alpha = math.exp(-1.0 / (rate_hz * tau_s))
+    return lfilter([1.0 - alpha], [1.0, -alpha], b, zi=[alpha * b[0]])[0]
+
+
+def estimate_tau_s(b: np.ndarray, v: np.ndarray, rate_hz: float) -> float:
+    """Return the coil's settling time constant seen in a sweep, seconds (0 to MAX_TAU_S).
+
+    Without it the commanded field leads what the sensor sees, which opens the V-B line into
+    a thin ellipse (read as nonlinearity) and biases the slope. The time constant that
+    minimises the straight-line residual of the most responsive output is found on a grid,
+    refined four times.
+    """
+    if b.size < 100 or not np.ptp(b) > 0:
+        return 0.0
+    row = v[int(np.argmax(np.abs(np.corrcoef(np.vstack([b, v]))[0, 1:])))]
+
+    def cost(tau: float) -> float:
+        x = coil_response(b, tau, rate_hz)
+        design = np.vstack([x, np.ones_like(x)]).T
+        res = row - design @ np.linalg.lstsq(design, row, rcond=None)[0]
+        return float(res @ res)
+
+    step = MAX_TAU_S / 40
+    grid = np.arange(0.0, MAX_TAU_S + step / 2, step)
+    for _ in range(4):  # each pass narrows the bracket 20-fold
+        best = float(grid[int(np.argmin([cost(g) for g in grid]))])
+        grid = np.linspace(max(0.0, best - step), best + step, 41)
+        step = grid[1] - grid[0]
+    return best
+
+
+def _row(quantity: str, before: str, after: str) -> dict[str, str]:
+    return {"quantity": quantity, "before": before, "after": after}
+
+
+def _maybe_list(x: Any) -> list[float] | None:
+    return None if x is None else _list(np.asarray(x))
+
+
+def _is_plus_minus_axes(labels: list[str]) -> bool:
+    return sorted(labels) == sorted(f"{s}{a}" for a in AXIS_NAMES for s in "+-")
+
+
+def _state_sigma(sems: np.ndarray) -> np.ndarray | None:
+    """Per-state 1-sigma of the means, or None when the states are single rows (CSV)."""
+    if not np.all(np.isfinite(sems)) or not np.all(sems > 0):
+        return None
+    return sems
+
+
+def _residual_gate(
+    fields: np.ndarray, means: np.ndarray, sigma: np.ndarray | None, limit: float
+) -> dict[str, Any]:
+    name = "fit residuals against the noise"
+    if fields.shape[1] < 5:
+        return _gate(name, True, math.nan, limit, "too few states to test residuals")
+    fit = solvers.least_squares(fields, means)
+    res = np.asarray(fit.residual_rms_v)
+    if sigma is None:
+        return _gate(
+            name,
+            True,
+            math.nan,
+            limit,
+            f"residual rms {np.max(res) * 1e6:.2f} uV; no noise estimate to compare",
+        )
+    noise_v = np.sqrt(np.mean(sigma**2, axis=1))
+    # the rms residual of an N-state fit with 4 parameters is sqrt((N-4)/N) of the noise
+    dof_scale = math.sqrt((fields.shape[1] - 4) / fields.shape[1])
+    ratio = float(np.max(res / (noise_v * dof_scale)))
+    return _gate(
+        name,
+        ratio <= limit,
+        ratio,
+        limit,
+        f"worst axis residual is {ratio:.2f} x the noise of a state mean (limit {limit:g}); "
+        "more means a nonlinear sensor, a moving field or a wrong coil constant",
+    )
+
+
+def _readback_gate(records: dict[str, StepRecord], limit: float) -> dict[str, Any]:
+    errs = [
+        float(np.max(np.abs(s.readback_a - s.setpoint_a)))
+        for r in records.values()
+        for s in r.states
+        if np.all(np.isfinite(s.readback_a)) and np.any(s.setpoint_a != 0)
+    ]
+    if not errs:
+        return _gate("coil readback", True, math.nan, limit, "no readbacks recorded")
+    worst = max(errs)
+    return _gate(
+        "coil readback",
+        worst <= limit,
+        worst,
+        limit,
+        f"largest |readback - setpoint| {worst * 1e3:.3f} mA (limit {limit * 1e3:g} mA)",
+    )
+
+
+def _saturation_gate(records: dict[str, StepRecord], margin: float) -> dict[str, Any]:
+    worst_frac, where = 0.0, ""
+    for r in records.values():
+        range_v = r.attrs.get("range_v")
+        if not range_v or r.raw_v.size == 0:
+            continue
+        frac = float(np.max(np.abs(r.raw_v)) / float(range_v))
+        if frac > worst_frac:
+            worst_frac, where = frac, r.name
+    if not where:
+        return _gate("no saturation", True, math.nan, margin, "no DAQ range recorded")
+    return _gate(
+        "no saturation",
+        worst_frac < margin,
+        worst_frac,
+        margin,
+        f"largest output reached {worst_frac * 100:.1f} % of the DAQ range in the {where} step"
+        f" (limit {margin * 100:.0f} %)",
+    )

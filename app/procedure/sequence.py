@@ -1,0 +1,419 @@
+"""Drive the bench through the calibration steps, recording every sample as it comes.
+
+The sequence knows the instruments only through their Protocols. It never reads the virtual
+bench's truth: on a simulated bench it runs exactly the code it runs on hardware, with the
+bench's clock. Time inside a step is measured on the DAQ's sample timestamps, so settling and
+averaging windows mean the same on a fast simulated clock and on a real bench.
+
+Safety: whatever happens (abort, instrument fault, bad analysis, KeyboardInterrupt), ``run``
+ramps the coils to zero and switches them off in ``finally`` before it returns or raises, and
+every completed step is already flushed to the session file.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from app.procedure.analysis import Analysis, analyze_records
+from app.procedure.config import Procedure
+from app.procedure.events import (
+    Event,
+    Finished,
+    Log,
+    Progress,
+    Samples,
+    StepFinished,
+    StepStarted,
+)
+from app.procedure.recording import StateRecord, StepRecord
+from app.procedure.session import SessionWriter
+from instruments.bench import Bench
+from instruments.errors import CoilLimitError, InstrumentError
+
+AXES = {"x": 0, "y": 1, "z": 2}
+EARTH_FIELD_BOUND_T = 70e-6  # the largest geomagnetic field anywhere on Earth, with margin
+
+
+class Aborted(Exception):
+    """The operator aborted the run."""
+
+
+@dataclass
+class RunResult:
+    status: str  # "complete", "aborted", "failed"
+    records: dict[str, StepRecord]
+    calibration: dict[str, Any] | None
+    error: BaseException | None = None
+    analysis: Analysis | None = None
+
+
+def reference_directions(procedure: Procedure) -> list[tuple[str, np.ndarray]]:
+    """Return (label, unit vector) of every reference state, in the order they are applied."""
+    out: list[tuple[str, np.ndarray]] = []
+    for name, j in AXES.items():
+        for sign, s in (("+", 1.0), ("-", -1.0)):
+            d = np.zeros(3)
+            d[j] = s
+            out.append((f"{sign}{name}", d))
+    if procedure.reference.directions == "axes+diagonals":
+        for sx in (1, -1):
+            for sy in (1, -1):
+                for sz in (1, -1):
+                    d = np.array([sx, sy, sz], dtype=np.float64) / math.sqrt(3)
+                    label = "".join("+" if v > 0 else "-" for v in (sx, sy, sz)) + "xyz"
+                    out.append((label, d))
+    for k, d in enumerate(procedure.reference.extra_directions):
+        v = np.asarray(d, dtype=np.float64)
+        out.append((f"extra{k}", v / np.linalg.norm(v)))
+    return out
+
+
+class Sequence:
+    """One calibration run on one bench.
+
+    Args:
+        bench: the opened instruments.
+        procedure: what to run.
+        session: where every sample goes as it is acquired.
+        on_event: called (from the running thread) with each Event.
+        abort: set it from any thread to abort at the next block.
+        analyze: turns the records into an Analysis (default: the standard analysis).
+    """
+
+    def __init__(
+        self,
+        bench: Bench,
+        procedure: Procedure,
+        session: SessionWriter,
+        on_event: Callable[[Event], None] | None = None,
+        abort: threading.Event | None = None,
+        analyze: Callable[[dict[str, StepRecord], Procedure, dict[str, Any]], Analysis]
+        | None = None,
+    ) -> None:
+        self.bench = bench
+        self.procedure = procedure
+        self.session = session
+        self.abort = abort or threading.Event()
+        self._on_event = on_event or (lambda event: None)
+        self._analyze = analyze or analyze_records
+        self._k = np.asarray(bench.config.coil.constant_t_per_a, dtype=np.float64)
+        self.records: dict[str, StepRecord] = {}
+        self._steps = procedure.enabled_steps()
+        self._planned = {s: self._planned_s(s) for s in self._steps}
+        self._done_s = 0.0
+        self._wall0 = time.monotonic()
+
+    # ----------------------------------------------------------------- public
+    def run(self) -> RunResult:
+        """Run every enabled step, analyse, and return; the coils are off when it returns."""
+        status, error, analysis = "complete", None, None
+        try:
+            self._check_limits()
+            self._configure_daq()
+            for index, step in enumerate(self._steps):
+                self._emit(StepStarted(step, index, len(self._steps)))
+                getattr(self, f"_step_{step}")()
+                self._done_s += self._planned[step]
+            self._log("info", "all steps recorded; analysing")
+            analysis = self._analyze(self.records, self.procedure, self.bench.meta())
+            self.session.write_results(analysis.calibration)
+        except Aborted as exc:
+            status, error = "aborted", exc
+        except BaseException as exc:  # noqa: BLE001 - every failure must reach finally and report
+            status, error = "failed", exc
+        finally:
+            self._shutdown()
+        calibration = None if analysis is None else analysis.calibration
+        self._emit(Finished(status, calibration, None if error is None else str(error)))
+        if status == "failed" and not isinstance(error, Exception):
+            raise error  # KeyboardInterrupt, SystemExit: coils are already off
+        return RunResult(status, self.records, calibration, error, analysis)
+
+    # ------------------------------------------------------------------ steps
+    def _step_connect(self) -> None:
+        b = self.bench
+        for role, inst in (("DAQ", b.daq), ("coil supply", b.coil), ("turntable", b.turntable)):
+            self._log("info", f"{role}: {inst.identify()}")
+        for err in b.coil.clear_errors():
+            self._log("warning", f"coil supply had a queued error, now cleared: {err}")
+        b.turntable.set_orientation(0.0, site="coil", mount="upright")
+        b.coil.ramp_to(np.zeros(3))
+        b.coil.set_output(True)
+        rec = self._begin("connect")
+        self._hold(rec, "zero", np.zeros(3), self.procedure.connect.zero_field_s, settle_s=0.2)
+        self._end(rec)
+        _, mean, _ = rec.state_means()
+        self._log(
+            "info", "zero-field outputs: " + ", ".join(f"{v * 1e3:+.3f} mV" for v in mean[:, 0])
+        )
+
+    def _step_reference(self) -> None:
+        cfg = self.procedure.reference
+        rec = self._begin("reference")
+        self.bench.coil.set_output(True)
+        dirs = reference_directions(self.procedure)
+        rec.attrs["field_t"] = cfg.field_t
+        rec.attrs["solver"] = cfg.solver
+        for k, (label, d) in enumerate(dirs):
+            self._hold(rec, label, cfg.field_t * d, cfg.average_s, cfg.settle_s, k / len(dirs))
+        self.bench.coil.ramp_to(np.zeros(3))
+        self._end(rec)
+
+    def _step_sweep(self) -> None:
+        cfg = self.procedure.sweep
+        rec = self._begin("sweep")
+        rec.attrs.update(
+            frequency_hz=cfg.frequency_hz,
+            amplitude_t=cfg.amplitude_t,
+            periods=cfg.periods,
+            axes=list(cfg.axes),
+        )
+        coil, clock = self.bench.coil, self.bench.clock
+        coil.ramp_to(np.zeros(3))
+        coil.set_output(True)
+        duration = cfg.periods / cfg.frequency_hz
+        per_setpoint = max(1, round(self.bench.daq.rate_hz / cfg.setpoint_rate_hz))
+        for n, axis in enumerate(cfg.axes):
+            j = AXES[axis]
+            self._drain()
+            start = self._samples(rec)
+            t0 = clock.now()
+            setpoint = np.zeros(3)
+            while True:
+                t = clock.now() - t0
+                if t >= duration:
+                    break
+                field = np.zeros(3)
+                field[j] = cfg.amplitude_t * math.sin(2 * math.pi * cfg.frequency_hz * t)
+                setpoint = field / self._k
+                coil.set_currents(setpoint)
+                self._read(rec, per_setpoint, field, (n + t / duration) / len(cfg.axes))
+            rec.states.append(
+                StateRecord(label=axis, start=start, stop=self._samples(rec), setpoint_a=setpoint)
+            )
+            coil.ramp_to(np.zeros(3))
+        self._end(rec)
+
+    def _step_noise(self) -> None:
+        cfg = self.procedure.noise
+        coil = self.bench.coil
+        coil.ramp_to(np.zeros(3))
+        coil.set_output(False)
+        rec = self._begin("noise")
+        rec.attrs["resolution_hz"] = cfg.resolution_hz
+        self._hold(rec, "coils-off", None, cfg.duration_s, settle_s=0.5)
+        self._end(rec)
+
+    def _step_azimuth(self) -> None:
+        cfg = self.procedure.azimuth
+        coil, table = self.bench.coil, self.bench.turntable
+        coil.ramp_to(np.zeros(3))
+        coil.set_output(False)
+        rec = self._begin("azimuth")
+        rec.attrs["step_deg"] = cfg.step_deg
+        angles = cfg.angles_deg()
+        for k, angle in enumerate(angles):
+            table.set_orientation(angle, site="earth", mount="upright")
+            self._hold(
+                rec, f"{angle:g}deg", None, cfg.average_s, cfg.settle_s, k / len(angles), angle
+            )
+            rec.states[-1].site = "earth"
+        self._end(rec)
+
+    # ---------------------------------------------------------------- helpers
+    def _check_limits(self) -> None:
+        cfg = self.procedure
+        kmin = float(self._k.min())
+        imax = self.bench.coil.max_current_a
+        for step, field in (
+            ("reference", cfg.reference.field_t if cfg.reference.enabled else 0.0),
+            ("sweep", cfg.sweep.amplitude_t if cfg.sweep.enabled else 0.0),
+        ):
+            if field / kmin > imax:
+                raise CoilLimitError(
+                    f"the {step} step needs {field / kmin:.3f} A for {field * 1e6:g} uT, above "
+                    f"the supply limit {imax} A; lower the field in the procedure."
+                )
+
+    def _configure_daq(self) -> None:
+        cfg = self.procedure
+        field = max(
+            cfg.reference.field_t if cfg.reference.enabled else 0.0,
+            cfg.sweep.amplitude_t if cfg.sweep.enabled else 0.0,
+            EARTH_FIELD_BOUND_T if cfg.azimuth.enabled else 0.0,
+        )
+        d = self.bench.config.daq
+        self.bench.daq.configure(
+            rate_hz=d.rate_hz,
+            range_v=d.range_v,
+            expected_max_v=1.5 * cfg.datasheet_sensitivity_v_per_t * field,
+            terminal=d.terminal,
+            block_size=max(1, round(d.rate_hz * d.block_s)),
+        )
+        self.bench.daq.start()
+        self._log(
+            "info", f"DAQ at {self.bench.daq.rate_hz:g} Hz, range +/-{self.bench.daq.range_v:g} V"
+        )
+
+    def _begin(self, name: str) -> StepRecord:
+        rec = StepRecord(name=name, rate_hz=self.bench.daq.rate_hz)
+        rec.attrs["range_v"] = self.bench.daq.range_v
+        self._lost0 = self.bench.daq.lost_samples
+        self.records[name] = rec
+        self.session.begin_step(rec)
+        self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._count = 0
+        return rec
+
+    def _end(self, rec: StepRecord, status: str = "complete") -> None:
+        self._consolidate(rec)
+        rec.status = status
+        rec.lost_samples = self.bench.daq.lost_samples - self._lost0
+        self.session.end_step(rec)
+        self._emit(StepFinished(rec.name, status))
+
+    def _consolidate(self, rec: StepRecord) -> None:
+        if self._chunks:
+            rec.raw_v = np.concatenate([rec.raw_v, *[c[0] for c in self._chunks]], axis=1)
+            rec.b_t = np.concatenate([rec.b_t, *[c[1] for c in self._chunks]], axis=1)
+            rec.t_s = np.concatenate([rec.t_s, *[c[2] for c in self._chunks]])
+            self._chunks = []
+
+    def _samples(self, rec: StepRecord) -> int:
+        return self._count
+
+    def _read(self, rec: StepRecord, n: int | None, field_t: np.ndarray | None, frac: float) -> Any:
+        if self.abort.is_set():
+            raise Aborted("aborted by the operator")
+        block = self.bench.daq.read(n)
+        b = np.zeros((3, block.n)) if field_t is None else np.repeat(field_t[:, None], block.n, 1)
+        self.session.append(block, b)
+        self._chunks.append((block.data_v, b, block.times_s()))
+        self._count += block.n
+        self._emit(Samples(rec.name, block, b))
+        self._progress(rec.name, frac)
+        return block
+
+    def _drain(self) -> None:
+        """Read and record until the samples reach the present on the bench's clock."""
+        rec = self.records[self._current_step()]
+        now = self.bench.clock.now()
+        while True:
+            block = self._read(rec, None, self._last_field, self._last_frac)
+            if block.t0_s + block.n / block.rate_hz >= now:
+                return
+
+    def _current_step(self) -> str:
+        return next(reversed(self.records))
+
+    _last_field: np.ndarray | None = None
+    _last_frac = 0.0
+
+    def _hold(
+        self,
+        rec: StepRecord,
+        label: str,
+        field_t: np.ndarray | None,
+        average_s: float,
+        settle_s: float,
+        frac0: float = 0.0,
+        angle_deg: float = 0.0,
+    ) -> None:
+        """Apply ``field_t`` (None: leave the coils), settle, then average ``average_s``."""
+        coil = self.bench.coil
+        setpoint = np.zeros(3)
+        if field_t is not None:
+            setpoint = field_t / self._k
+            coil.ramp_to(setpoint)
+        self._last_field = None if field_t is None else np.asarray(field_t, dtype=np.float64)
+        self._last_frac = frac0
+        t_ready = self.bench.clock.now() + settle_s
+        planned = self._planned_state_s(rec.name)
+        # discard (but record) everything up to the end of the settling time
+        while True:
+            block = self._read(rec, None, self._last_field, frac0)
+            if block.t0_s + block.n / block.rate_hz >= t_ready:
+                break
+        self._consolidate(rec)
+        t = rec.t_s
+        start = int(np.searchsorted(t, t_ready))
+        need = start + max(2, round(average_s * rec.rate_hz))
+        while self._count < need:
+            done = (self._count - start) / max(1, need - start)
+            self._read(rec, None, self._last_field, frac0 + done * planned)
+        self._consolidate(rec)
+        readback = coil.read_currents() if field_t is not None else np.zeros(3)
+        rec.states.append(
+            StateRecord(
+                label=label,
+                start=start,
+                stop=need,
+                field_t=np.zeros(3) if field_t is None else np.asarray(field_t, dtype=np.float64),
+                setpoint_a=setpoint,
+                readback_a=np.asarray(readback, dtype=np.float64),
+                angle_deg=angle_deg,
+            )
+        )
+
+    def _planned_state_s(self, step: str) -> float:
+        """Fraction of a step that one held state takes (for progress)."""
+        if step == "reference":
+            return 1.0 / len(reference_directions(self.procedure))
+        if step == "azimuth":
+            return 1.0 / len(self.procedure.azimuth.angles_deg())
+        return 1.0
+
+    def _planned_s(self, step: str) -> float:
+        p = self.procedure
+        if step == "connect":
+            return p.connect.zero_field_s + 0.2
+        if step == "reference":
+            n = len(reference_directions(p))
+            return n * (p.reference.settle_s + p.reference.average_s + 0.5)
+        if step == "sweep":
+            return len(p.sweep.axes) * p.sweep.periods / p.sweep.frequency_hz
+        if step == "noise":
+            return p.noise.duration_s + 0.5
+        if step == "azimuth":
+            return len(p.azimuth.angles_deg()) * (p.azimuth.settle_s + p.azimuth.average_s)
+        raise ValueError(step)
+
+    def _progress(self, step: str, frac: float) -> None:
+        frac = min(max(frac, 0.0), 1.0)
+        total = sum(self._planned.values())
+        overall = (self._done_s + frac * self._planned[step]) / total
+        wall = time.monotonic() - self._wall0
+        left = wall / overall * (1 - overall) if overall > 1e-3 else math.nan
+        self._emit(Progress(step, frac, overall, left))
+
+    def _shutdown(self) -> None:
+        """Make the coils safe and stop the DAQ; keep what was recorded."""
+        for name, rec in self.records.items():
+            if rec.status == "running":
+                self._consolidate(rec)
+                rec.status = "aborted"
+                try:
+                    self.session.end_step(rec)
+                except Exception as exc:  # noqa: BLE001 - the coils matter more than the file
+                    self._log("error", f"could not finish step {name} in the session: {exc}")
+        try:
+            self.bench.coil.safe_off()
+        except InstrumentError as exc:
+            self._log("error", f"COILS MAY BE ON: safe_off failed: {exc}")
+        try:
+            self.bench.daq.stop()
+        except InstrumentError as exc:
+            self._log("warning", f"DAQ stop failed: {exc}")
+
+    def _log(self, level: str, message: str) -> None:
+        self._emit(Log(level, message))
+
+    def _emit(self, event: Event) -> None:
+        self._on_event(event)
