@@ -190,7 +190,7 @@ def test_without_overwrite_an_overrun_stops_the_acquisition_until_restarted(
     assert task.in_stream.curr_read_pos == 50
 
 
-def test_a_read_timeout_is_the_real_samples_not_yet_available_error(tasks: Tasks) -> None:
+def test_a_read_timeout_is_the_real_samples_not_yet_available_error() -> None:
     bench = VirtualBench(load_scenario(), SimClock(speed=1.0))
     srv, _ = serve_nidaqmx(bench)
     ch = grpc.insecure_channel(srv.address)
