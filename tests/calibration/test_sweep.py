@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from calibration.errors import CalibrationError, NonFiniteError, ShapeError, SignalTooSmallError
+from calibration.geometry import matrix_from_geometry
 from calibration.sweep import SweepResult, analyze_sweep
 
 RATE_HZ = 200.0
@@ -13,10 +14,9 @@ F_SWEEP_HZ = 0.125
 SIGMA_V = 1e-4  # white output noise per sample, volts
 
 # The paper's sensor (section 3.1): S_i and direction angles; row i of M is S_i n_i.
-PAPER_S = np.array([2034.9, 1956.0, 2407.0])
-PAPER_ANGLES_DEG = np.array([[178.2, 88.3, 90.5], [88.68, 178.3, 91.0], [90.3, 92.0, 2.02]])
-_N = np.cos(np.radians(PAPER_ANGLES_DEG))
-PAPER_M = PAPER_S[:, None] * _N / np.linalg.norm(_N, axis=1, keepdims=True)
+PAPER_M = matrix_from_geometry(
+    [2034.9, 1956.0, 2407.0], [[178.2, 88.3, 90.5], [88.68, 178.3, 91.0], [90.3, 92.0, 2.02]]
+)
 OFFSET_V = np.array([0.012, -0.008, 0.020])
 
 
