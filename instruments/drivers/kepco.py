@@ -111,13 +111,14 @@ class KepcoBop:
 
     def configure(self) -> None:
         """Clear status, select current mode, set the compliance; learn setpoint and output."""
-        self._link.write("*CLS")
-        self._link.write("FUNC:MODE CURR")
         volt = f"VOLT {format_voltage(self._compliance_v)}"
-        self._link.write(volt)
-        self._link.check_errors("*CLS; FUNC:MODE CURR; " + volt)
-        self.query_setpoint_a()
-        self._output_on = self._link.query("OUTP?", idempotent=True, parse=parse_bool)
+        with self._link.lock:
+            self._link.write("*CLS")
+            self._link.write("FUNC:MODE CURR")
+            self._link.write(volt)
+            self._link.check_errors("*CLS; FUNC:MODE CURR; " + volt)
+            self.query_setpoint_a()
+            self._output_on = self._link.query("OUTP?", idempotent=True, parse=parse_bool)
 
     def clear_errors(self) -> list[str]:
         """Drain the error queue (``SYST:ERR?``) and return its entries."""
@@ -131,8 +132,9 @@ class KepcoBop:
                 "Nothing was sent."
             )
         command = f"CURR {format_current(current_a)}"
-        self._link.write(command)
-        self._link.check_errors(command)
+        with self._link.lock:
+            self._link.write(command)
+            self._link.check_errors(command)
         self._setpoint_a = float(format_current(current_a))
 
     def setpoint_a(self) -> float:
@@ -151,8 +153,9 @@ class KepcoBop:
     def set_output(self, on: bool) -> None:
         """Switch the output on or off and check the error queue."""
         command = "OUTP ON" if on else "OUTP OFF"
-        self._link.write(command)
-        self._link.check_errors(command)
+        with self._link.lock:
+            self._link.write(command)
+            self._link.check_errors(command)
         self._output_on = bool(on)
 
     def output_on(self) -> bool:

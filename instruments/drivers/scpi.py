@@ -21,6 +21,7 @@ import logging
 import re
 import socket
 import string
+import threading
 from collections.abc import Callable
 from typing import Any, Protocol, TypeVar
 
@@ -182,6 +183,8 @@ class ScpiLink:
         self._retries = retries
         self._broken = False
         self._desync = False
+        self.lock = threading.RLock()
+        """Held by every exchange; hold it across a command and its error check."""
 
     @property
     def name(self) -> str:
@@ -195,8 +198,9 @@ class ScpiLink:
 
     def write(self, command: str) -> None:
         """Send one command line that has no reply; never repeated."""
-        self._ensure_open(command)
-        self._send(command)
+        with self.lock:
+            self._ensure_open(command)
+            self._send(command)
 
     def query(
         self,
@@ -211,7 +215,10 @@ class ScpiLink:
         ``parse`` raising ValueError marks the reply garbled. Only an idempotent query is
         retried (up to ``retries`` more times); the last failure raises LinkError.
         """
-        who = who or self._name
+        with self.lock:
+            return self._query(command, idempotent, parse, who or self._name)
+
+    def _query(self, command: str, idempotent: bool, parse: Callable[[str], T], who: str) -> T:
         attempts = 1 + (self._retries if idempotent else 0)
         failure: LinkError | None = None
         for attempt in range(attempts):
@@ -243,6 +250,10 @@ class ScpiLink:
         """Read ``SYST:ERR?`` until ``0,"No error"``; return the entries, oldest first."""
         who = who or self._name
         entries: list[str] = []
+        with self.lock:
+            return self._drain(entries, who)
+
+    def _drain(self, entries: list[str], who: str) -> list[str]:
         for _ in range(MAX_ERROR_ENTRIES):
             # SYST:ERR? pops the queue, so a retry could lose an entry: never retried.
             code, _message, reply = self.query(

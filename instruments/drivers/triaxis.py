@@ -95,13 +95,14 @@ class TriaxisChannel:
         """Select current mode, set the compliance; learn setpoint and output state."""
         mode = f"SOUR{self._n}:FUNC:MODE CURR"
         volt = f"SOUR{self._n}:VOLT {format_voltage(self._compliance_v)}"
-        self._link.write(mode)
-        self._link.write(volt)
-        self._link.check_errors(f"{mode}; {volt}", who=self._who)
-        self.query_setpoint_a()
-        self._output_on = self._link.query(
-            f"OUTP{self._n}?", idempotent=True, parse=parse_bool, who=self._who
-        )
+        with self._link.lock:
+            self._link.write(mode)
+            self._link.write(volt)
+            self._link.check_errors(f"{mode}; {volt}", who=self._who)
+            self.query_setpoint_a()
+            self._output_on = self._link.query(
+                f"OUTP{self._n}?", idempotent=True, parse=parse_bool, who=self._who
+            )
 
     def clear_errors(self) -> list[str]:
         """Drain the shared error queue and return its entries."""
@@ -115,8 +116,9 @@ class TriaxisChannel:
                 "Nothing was sent."
             )
         command = f"SOUR{self._n}:CURR {format_current(current_a)}"
-        self._link.write(command)
-        self._link.check_errors(command, who=self._who)
+        with self._link.lock:
+            self._link.write(command)
+            self._link.check_errors(command, who=self._who)
         self._setpoint_a = float(format_current(current_a))
 
     def setpoint_a(self) -> float:
@@ -139,8 +141,9 @@ class TriaxisChannel:
     def set_output(self, on: bool) -> None:
         """Switch the channel's output on or off and check the error queue."""
         command = f"OUTP{self._n} {'ON' if on else 'OFF'}"
-        self._link.write(command)
-        self._link.check_errors(command, who=self._who)
+        with self._link.lock:
+            self._link.write(command)
+            self._link.check_errors(command, who=self._who)
         self._output_on = bool(on)
 
     def output_on(self) -> bool:
@@ -203,8 +206,9 @@ class TriaxisSupply(ThreeAxisSupply):
 
     def configure(self) -> None:
         """Clear status once (``*CLS``), then configure the three channels."""
-        self._link.write("*CLS")
-        super().configure()
+        with self._link.lock:
+            self._link.write("*CLS")
+            super().configure()
 
     def clear_errors(self) -> list[str]:
         """Drain the shared error queue and return its entries."""

@@ -146,10 +146,12 @@ class BenchTurntable:
     ) -> None:
         """Move to ``site`` and ``mount``, turn to ``angle_deg`` about lab +z; wait until idle."""
         _check_orientation(angle_deg, site, mount)
-        for command in (f"SITE {site}", f"MOUNT {mount}", f"ROT {angle_deg:.3f}"):
-            # An absolute move is harmless to repeat, but a lost OK cannot tell a refused move
-            # from an accepted one: these commands are not retried.
-            self._link.query(command, idempotent=False, parse=_Acknowledge(self._who, command))
+        with self._link.lock:
+            for command in (f"SITE {site}", f"MOUNT {mount}", f"ROT {angle_deg:.3f}"):
+                # An absolute move is harmless to repeat, but a lost OK cannot tell a refused
+                # move from an accepted one: these commands are not retried.
+                ack = _Acknowledge(self._who, command)
+                self._link.query(command, idempotent=False, parse=ack)
         deadline_s = self._clock.now() + self._move_timeout_s
         while True:
             now_angle_deg, now_site, now_mount, state = self._position()

@@ -507,6 +507,7 @@ class LineServer:
         self._url = ""
         self._buffer = bytearray()
         self._listed: set[str] = set()
+        self._pending: list[str] = []
         self._drop_until = 0.0
         self._garbage_left = 0
         self._slow_until = 0.0
@@ -547,14 +548,14 @@ class LineServer:
         return self._url
 
     def trigger(self, name: str) -> None:
-        """Start a fault episode now (one of ``fault_names``)."""
+        """Start a fault episode (one of ``fault_names``) before the next line is handled."""
         if name not in self._fault_names:
             raise ConfigError(
                 f"{self.device.name}: fault {name!r} is not one this server acts on "
                 f"({', '.join(self._fault_names) or 'none'})."
             )
         with self._lock:
-            self._start_episode(name)
+            self._pending.append(name)  # the server thread owns the sockets: it starts it
 
     def stop(self) -> None:
         """Stop the thread and close the port or pty (idempotent)."""
@@ -663,6 +664,9 @@ class LineServer:
                 continue
             with self._lock:
                 self._poll_faults()
+                if time.monotonic() < self._drop_until:
+                    self._buffer.clear()
+                    return
                 self.device.tick()
                 try:
                     line = raw.decode("ascii")
@@ -707,8 +711,9 @@ class LineServer:
     def _poll_faults(self) -> None:
         # Edge-triggered: a name newly listed in the bench's faults starts one episode.
         listed = {name for name in self._fault_names if self._bench.has_fault(name)}
-        for name in sorted(listed - self._listed):
+        for name in [*self._pending, *sorted(listed - self._listed)]:
             self._start_episode(name)
+        self._pending.clear()
         self._listed = listed
         if self._slewing and time.monotonic() >= self._slow_until:
             self._slewing = False

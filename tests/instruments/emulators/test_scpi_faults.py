@@ -171,3 +171,17 @@ def test_faults_count_from_the_first_connection(make_rig: Any) -> None:
     rig = make_rig("kepco-bop", "127.0.0.1:0")
     first_s = rig.group.first_connection_s
     assert first_s is not None and 0.0 <= first_s <= rig.bench.now()
+
+
+@pytest.mark.parametrize("listen", TRANSPORTS)
+def test_a_fault_triggered_on_one_link_names_that_axis(make_rig: Any, listen: str) -> None:
+    rig = make_rig("kepco-bop", listen)
+    rig.group.servers[1].trigger("coil-link-drop")  # only the y supply's link goes down
+    with pytest.raises(LinkError, match="axis y"):
+        rig.coil.set_currents(np.array([0.1, 0.1, 0.1]))
+    # x was set before y failed; z was never sent to.
+    np.testing.assert_array_equal(rig.bench.coil_setpoints_a(), [0.1, -0.3, 0.2])
+    time.sleep(FAULTS.drop_s)
+    rig.coil.safe_off()
+    rig.assert_safe()
+    assert [s.episodes for s in rig.group.servers] == [[], ["coil-link-drop"], []]
