@@ -46,7 +46,13 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from calibration._checks import LAB_LABELS, as_array, require_finite, require_same_columns
+from calibration._checks import (
+    LAB_LABELS,
+    as_array,
+    require_finite,
+    require_same_columns,
+    shape_of,
+)
 from calibration.errors import CalibrationError, ShapeError, SignalTooSmallError
 from calibration.results import FloatArray, JsonResult
 
@@ -58,8 +64,8 @@ MIN_STEPS = 3
 
 def _as_columns(value: npt.ArrayLike, name: str) -> tuple[FloatArray, bool]:
     """Return value as (3, N) and whether it was a single (3,) vector."""
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 1:
+    shape = shape_of(value)
+    if shape is not None and len(shape) == 1:
         return as_array(value, name, (3,))[:, None], True
     return as_array(value, name, (3, None)), False
 

@@ -283,6 +283,17 @@ def _check_times(times_s: npt.ArrayLike, n: int, rate_hz: float) -> None:
         )
 
 
+def _positive(value: object, name: str, what: str) -> float:
+    """Return ``value`` as a finite positive float or raise CalibrationError."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        x = math.nan
+    if isinstance(value, bool) or not (math.isfinite(x) and x > 0):
+        raise CalibrationError(f"{name} must be {what}, got {value!r}")
+    return x
+
+
 def noise_density(
     v_v: npt.ArrayLike,
     rate_hz: float,
@@ -309,16 +320,11 @@ def noise_density(
         CalibrationError: non-uniform timestamps, a rate too low for 1 Hz, bad parameters or a
             zero or non-finite sensitivity.
     """
-    if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
-        raise CalibrationError(f"rate_hz must be a positive sample rate, got {rate_hz!r}")
-    if not (
-        isinstance(resolution_hz, int | float)
-        and math.isfinite(resolution_hz)
-        and 0 < resolution_hz < rate_hz / 2
-    ):
+    rate_hz = _positive(rate_hz, "rate_hz", "a positive sample rate")
+    resolution_hz = _positive(resolution_hz, "resolution_hz", "a positive bin spacing")
+    if not resolution_hz < rate_hz / 2:
         raise CalibrationError(
-            f"resolution_hz must be positive and below Nyquist ({rate_hz / 2:g} Hz), "
-            f"got {resolution_hz!r}"
+            f"resolution_hz must be below Nyquist ({rate_hz / 2:g} Hz), got {resolution_hz!r}"
         )
     if detrend not in ("linear", "constant"):
         raise CalibrationError(f"detrend must be 'linear' or 'constant', got {detrend!r}")
@@ -335,9 +341,8 @@ def noise_density(
     if times_s is not None:
         t = as_array(times_s, "times_s", (None,))
         require_same_columns(t, "times_s", v, "v_v")
-        _check_times(t, n, float(rate_hz))
-    rate_hz = float(rate_hz)
-    segment = _segment_samples(rate_hz, float(resolution_hz))
+        _check_times(t, n, rate_hz)
+    segment = _segment_samples(rate_hz, resolution_hz)
     if n < segment:
         raise ShapeError(
             f"the noise record holds {n} samples ({n / rate_hz:.4g} s) but a resolution of "

@@ -326,6 +326,8 @@ def analyze_sweep(
         raise CalibrationError(f"min_points must be an integer >= 3, got {min_points!r}")
     if not (min_snr > 0 and np.isfinite(min_snr)):
         raise CalibrationError(f"min_snr must be positive, got {min_snr!r}")
+    if not (frequency_hz > 0 and np.isfinite(frequency_hz)):
+        raise CalibrationError(f"frequency_hz must be a positive frequency, got {frequency_hz!r}")
     b = as_array(b_t, "b_t", (None,))
     v = as_array(v_v, "v_v", (3, None))
     require_same_columns(b, "b_t", v, "v_v")

@@ -179,6 +179,8 @@ def test_bad_input_raises_typed_errors() -> None:
         heading_deg(after, np.zeros_like(after))
     with pytest.raises(ShapeError, match=r"\(3,\)"):
         heading_deg([1.0, 2.0])
+    with pytest.raises(ShapeError, match="field_t"):
+        heading_deg([[1.0, 2.0], [3.0]])
 
 
 def test_result_round_trips_through_json() -> None:

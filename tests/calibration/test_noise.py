@@ -160,6 +160,10 @@ def test_bad_records_raise_typed_errors() -> None:
         noise_density(v, RATE_HZ, [2000.0, 0.0, 2000.0])
     with pytest.raises(ShapeError, match="transposed"):
         noise_density(v.T, RATE_HZ, SENS_V_PER_T)
+    with pytest.raises(CalibrationError, match="rate_hz"):
+        noise_density(v, 0.0, SENS_V_PER_T)
+    with pytest.raises(CalibrationError, match="resolution_hz"):
+        noise_density(v, RATE_HZ, SENS_V_PER_T, resolution_hz=RATE_HZ)
     with pytest.raises(CalibrationError, match="detrend"):
         noise_density(v, RATE_HZ, SENS_V_PER_T, detrend="none")  # type: ignore[arg-type]
 
