@@ -1,0 +1,283 @@
+"""The Live tab: strip charts of the raw outputs and the calibrated field, with statistics.
+
+A QTimer redraws at ``REDRAW_HZ`` from the ring buffers of ``LiveStreams``: the visible window is
+copied (scaled to its display unit) into preallocated arrays and handed to ``setData``. Samples
+are appended as they arrive, whether or not the charts are paused or drawn, so drawing never
+loses one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import Qt, QTimer, Signal
+from PySide6.QtWidgets import (
+    QAbstractItemView,
+    QComboBox,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QHeaderView,
+    QLabel,
+    QPushButton,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.gui.streams import LiveStreams
+from app.gui.viewmodels import window_stats
+from app.plots import display_unit, display_unit_v, palette, pretty_unit
+
+REDRAW_HZ = 30.0
+STATS_EVERY_S = 0.4
+SPANS_S = (2.0, 5.0, 10.0, 30.0, 60.0)
+RAW_NAMES = ("V1", "V2", "V3")
+FIELD_NAMES = ("Bx", "By", "Bz", "|B|")
+
+
+class LiveView(QWidget):
+    """Seven strip charts (V1-V3; Bx, By, Bz, |B|), pause, window length and statistics."""
+
+    paused_changed = Signal(bool)
+
+    def __init__(self, streams: LiveStreams, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.streams = streams
+        self.paused = False
+        self.span_s = 10.0
+        self.frames = 0
+        self._units = {"raw": ("V", 1.0), "field": ("uT", 1e6)}
+        self._stats_age = math.inf
+        self._last_total = -1
+        self._alloc(streams.raw.capacity)
+
+        pal = palette("dark")
+        outer = QHBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        self.graphics = pg.GraphicsLayoutWidget()
+        self.graphics.setBackground(pal.background)
+        outer.addWidget(self.graphics, 1)
+        self.raw_plots: list[pg.PlotItem] = []
+        self.field_plots: list[pg.PlotItem] = []
+        self.raw_curves: list[pg.PlotDataItem] = []
+        self.field_curves: list[pg.PlotDataItem] = []
+        colors = [*pal.axes, pal.magnitude]
+        # a 12-row grid: three raw charts of 4 rows beside four field charts of 3 rows
+        for i, name in enumerate(RAW_NAMES):
+            plot = self.graphics.addPlot(row=4 * i, col=0, rowspan=4)
+            self._style(plot, f"{name} (V)", i == 2)
+            curve = plot.plot(pen=pg.mkPen(colors[i], width=1))
+            self.raw_plots.append(plot)
+            self.raw_curves.append(curve)
+        for i, name in enumerate(FIELD_NAMES):
+            plot = self.graphics.addPlot(row=3 * i, col=1, rowspan=3)
+            self._style(plot, f"{name} (\u00b5T)", i == 3)
+            curve = plot.plot(pen=pg.mkPen(colors[i], width=1))
+            self.field_plots.append(plot)
+            self.field_curves.append(curve)
+        for plots in (self.raw_plots, self.field_plots):
+            for p in plots[1:]:
+                p.setXLink(plots[0])
+        self.raw_plots[0].setTitle("Raw outputs", color=pal.foreground, size="10pt")
+        self.field_plots[0].setTitle(
+            "Calibrated field B = A (V \u2212 o)", color=pal.foreground, size="10pt"
+        )
+
+        side = QVBoxLayout()
+        outer.addLayout(side, 0)
+        controls = QGroupBox("View")
+        form = QFormLayout(controls)
+        self.pause_button = QPushButton("Pause  (Space)")
+        self.pause_button.setCheckable(True)
+        self.pause_button.toggled.connect(self.set_paused)
+        self.span = QComboBox()
+        for s in SPANS_S:
+            self.span.addItem(f"last {s:g} s", s)
+        self.span.setCurrentIndex(SPANS_S.index(self.span_s))
+        self.span.currentIndexChanged.connect(self._span_changed)
+        form.addRow(self.pause_button)
+        form.addRow("Window:", self.span)
+        self.cal_label = QLabel("")
+        self.cal_label.setWordWrap(True)
+        form.addRow(self.cal_label)
+        self.count_label = QLabel("")
+        form.addRow(self.count_label)
+        side.addWidget(controls)
+
+        stats = QGroupBox("Visible window")
+        sv = QVBoxLayout(stats)
+        self.stats_table = QTableWidget(len(RAW_NAMES) + len(FIELD_NAMES), 4)
+        self.stats_table.setHorizontalHeaderLabels(["mean", "std", "peak-peak", "unit"])
+        self.stats_table.setVerticalHeaderLabels([*RAW_NAMES, *FIELD_NAMES])
+        self.stats_table.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
+        header = self.stats_table.horizontalHeader()
+        header.setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
+        self.stats_table.setMinimumWidth(330)
+        self.stats_table.verticalHeader().setDefaultSectionSize(22)
+        sv.addWidget(self.stats_table)
+        side.addWidget(stats, 1)
+
+        self.timer = QTimer(self)
+        self.timer.setTimerType(Qt.TimerType.PreciseTimer)
+        self.timer.setInterval(round(1000 / REDRAW_HZ))
+        self.timer.timeout.connect(self.redraw)
+        self.timer.start()
+        self.update_calibration_label()
+
+    # ------------------------------------------------------------------------- set-up
+    def _alloc(self, capacity: int) -> None:
+        self._x = np.zeros(capacity)
+        self._raw = np.zeros((3, capacity))
+        self._field = np.zeros((4, capacity))
+
+    def _style(self, plot: pg.PlotItem, name: str, bottom: bool) -> None:
+        pal = palette("dark")
+        plot.showGrid(x=True, y=True, alpha=0.25)
+        plot.setDownsampling(auto=True, mode="peak")
+        plot.setClipToView(True)
+        plot.setMenuEnabled(False)
+        plot.getViewBox().setMouseEnabled(x=False, y=True)
+        plot.enableAutoRange(axis="y", enable=True)
+        plot.setXRange(-self.span_s, 0, padding=0)
+        for ax in ("left", "bottom"):
+            plot.getAxis(ax).setTextPen(pg.mkPen(pal.foreground))
+            plot.getAxis(ax).setPen(pg.mkPen(pal.foreground))
+        plot.getAxis("left").setWidth(62)
+        if bottom:
+            plot.setLabel("bottom", "time (s; 0 = newest sample)", color=pal.foreground)
+        else:
+            plot.getAxis("bottom").setStyle(showValues=False)
+        plot.setLabel("left", name, color=pal.foreground)
+
+    def resize_buffers(self) -> None:
+        """Reallocate the display arrays after the streams were resized."""
+        self._alloc(self.streams.raw.capacity)
+        self._last_total = -1
+
+    # ------------------------------------------------------------------------ control
+    def set_paused(self, paused: bool) -> None:
+        """Freeze the charts (acquisition goes on into the buffers) or resume them."""
+        self.paused = bool(paused)
+        if self.pause_button.isChecked() != self.paused:
+            self.pause_button.setChecked(self.paused)
+        self.pause_button.setText("Resume  (Space)" if self.paused else "Pause  (Space)")
+        self.paused_changed.emit(self.paused)
+        if not self.paused:
+            self._last_total = -1
+            self.redraw()
+
+    def _span_changed(self) -> None:
+        self.span_s = float(self.span.currentData())
+        for p in (*self.raw_plots, *self.field_plots):
+            p.setXRange(-self.span_s, 0, padding=0)
+        self._last_total = -1
+        self._stats_age = math.inf
+
+    def update_calibration_label(self) -> None:
+        """Say which calibration turns volts into the field shown."""
+        live = self.streams.live
+        if live.calibrated:
+            cal = live.calibration or {}
+            created = str(cal.get("created", ""))
+            self.cal_label.setText(
+                f"Field from calibration of sensor '{live.sensor_id}'"
+                + (f", {created}" if created else "")
+            )
+            self.cal_label.setStyleSheet("")
+        else:
+            self.cal_label.setText(
+                "No calibration loaded: the field charts stay empty and the raw outputs are in "
+                "volts. Run the calibration or open a calibration.json (Export tab)."
+            )
+            self.cal_label.setStyleSheet("color: #ef6c00; font-weight: bold;")
+        self._last_total = -1
+        self._stats_age = math.inf
+
+    # ------------------------------------------------------------------------- redraw
+    def redraw_now(self) -> None:
+        """Redraw at once, units and statistics included (for screenshots and tests)."""
+        self._last_total = -1
+        self._stats_age = math.inf
+        self.redraw()
+
+    def redraw(self) -> None:
+        """Copy the visible window into the display arrays and update the curves."""
+        if self.paused or not self.isVisible():
+            return
+        s = self.streams
+        if s.raw.total == self._last_total:
+            return
+        self._last_total = s.raw.total
+        t, v = s.raw.window(self.span_s)
+        n = t.size
+        self.frames += 1
+        if n == 0:
+            for c in (*self.raw_curves, *self.field_curves):
+                c.setData([], [])
+            return
+        self._stats_age += 1.0 / REDRAW_HZ
+        if self._stats_age >= STATS_EVERY_S:
+            self._choose_units(v, s.field.window(self.span_s)[1])
+        x = self._x[:n]
+        np.subtract(t, t[-1], out=x)
+        raw_scale = self._units["raw"][1]
+        np.multiply(v, raw_scale, out=self._raw[:, :n])
+        for i, c in enumerate(self.raw_curves):
+            c.setData(x, self._raw[i, :n])
+        _, b = s.field.window(self.span_s)
+        if s.live.calibrated and b.shape[1] == n:
+            np.multiply(b, self._units["field"][1], out=self._field[:, :n])
+            for i, c in enumerate(self.field_curves):
+                c.setData(x, self._field[i, :n])
+        else:
+            for c in self.field_curves:
+                c.setData([], [])
+        if self._stats_age >= STATS_EVERY_S:
+            self._stats_age = 0.0
+            self._update_stats(n)
+
+    def _choose_units(self, v: np.ndarray, b: np.ndarray) -> None:
+        rs, ru = display_unit_v(v)
+        fs, fu = display_unit(b) if self.streams.live.calibrated else (1e6, "uT")
+        if (ru, rs) != self._units["raw"]:
+            self._units["raw"] = (ru, rs)
+            for p, name in zip(self.raw_plots, RAW_NAMES, strict=True):
+                p.setLabel("left", f"{name} ({pretty_unit(ru)})")
+        if (fu, fs) != self._units["field"]:
+            self._units["field"] = (fu, fs)
+            for p, name in zip(self.field_plots, FIELD_NAMES, strict=True):
+                p.setLabel("left", f"{name} ({pretty_unit(fu)})")
+
+    def _update_stats(self, n: int) -> None:
+        ru = pretty_unit(self._units["raw"][0])
+        fu = pretty_unit(self._units["field"][0])
+        rows = window_stats(RAW_NAMES, self._raw[:, :n])
+        if self.streams.live.calibrated:
+            rows += window_stats(FIELD_NAMES, self._field[:, :n])
+        units = [ru] * 3 + [fu] * 4
+        for r in range(self.stats_table.rowCount()):
+            if r < len(rows):
+                st = rows[r]
+                cells = [_num(st.mean), _num(st.std), _num(st.peak_to_peak), units[r]]
+            else:
+                cells = ["-", "-", "-", "no cal."]
+            for col, text in enumerate(cells):
+                item = self.stats_table.item(r, col)
+                if item is None:
+                    item = QTableWidgetItem()
+                    item.setTextAlignment(
+                        Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter
+                    )
+                    self.stats_table.setItem(r, col, item)
+                item.setText(text)
+        self.count_label.setText(f"{n} samples shown; {self.streams.received} received")
+
+
+def _num(x: float) -> str:
+    if not math.isfinite(x):
+        return "-"
+    return f"{x:.5g}"

@@ -1,0 +1,248 @@
+"""The Results tab: the paper's Table 1, the angles with 1-sigma, the gates, and the plots.
+
+Every number shown comes from the calibration.json dict through ``ResultsModel``; the plots are
+drawn by ``app.plots`` (the same builders as the report) from the run's ``Figures``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import pyqtgraph as pg
+from PySide6.QtCore import Qt
+from PySide6.QtGui import QColor, QFont
+from PySide6.QtWidgets import (
+    QAbstractItemView,
+    QGroupBox,
+    QHBoxLayout,
+    QHeaderView,
+    QLabel,
+    QScrollArea,
+    QSizePolicy,
+    QSplitter,
+    QStackedWidget,
+    QTableWidget,
+    QTableWidgetItem,
+    QTabWidget,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app import plots
+from app.gui.viewmodels import ResultsModel
+from app.procedure.figures import Figures
+
+PLOT_TABS = ("Sweep", "Noise", "Azimuth (Fig. 3)", "Heading error", "Reference")
+
+
+class ResultsView(QWidget):
+    """Tables on the left, plot tabs on the right."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.calibration: dict[str, Any] | None = None
+        self.figures: Figures | None = None
+        outer = QVBoxLayout(self)
+        outer.setContentsMargins(4, 4, 4, 4)
+        self.stack = QStackedWidget()
+        outer.addWidget(self.stack)
+        self.empty = QLabel(
+            "No results yet.\n\nRun the calibration (Calibrate tab, F5) or open a session "
+            "(Export tab)."
+        )
+        self.empty.setAlignment(Qt.AlignmentFlag.AlignCenter)
+        self.stack.addWidget(self.empty)
+
+        splitter = QSplitter(Qt.Orientation.Horizontal)
+        self.stack.addWidget(splitter)
+        scroll = QScrollArea()
+        scroll.setWidgetResizable(True)
+        scroll.setMinimumWidth(470)
+        body = QWidget()
+        left = QVBoxLayout(body)
+        scroll.setWidget(body)
+        splitter.addWidget(scroll)
+
+        self.verdict = QLabel("")
+        bold = QFont(self.font())
+        bold.setBold(True)
+        bold.setPointSizeF(bold.pointSizeF() * 1.2)
+        self.verdict.setFont(bold)
+        self.verdict.setWordWrap(True)
+        left.addWidget(self.verdict)
+        self.source = QLabel("")
+        self.source.setWordWrap(True)
+        self.source.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        left.addWidget(self.source)
+
+        self.table = _table(["quantity", "before", "after"])
+        left.addWidget(_boxed("Before and after calibration (paper Table 1)", self.table))
+        self.directions = _table(["\u03b1 (to x)", "\u03b2 (to y)", "\u03b3 (to z)"])
+        self.directions.setVerticalHeaderLabels(["axis 1", "axis 2", "axis 3"])
+        left.addWidget(
+            _boxed(
+                "Direction angles of the sensing axes, deg (\u00b1 1\u03c3)",
+                self.directions,
+                vertical_header=True,
+            )
+        )
+        self.angles = _table(["angle", "this calibration (\u00b1 1\u03c3)", "paper 3-field"])
+        left.addWidget(_boxed("Angles between the axes", self.angles))
+        self.nonorth = QLabel("")
+        self.nonorth.setWordWrap(True)
+        left.addWidget(_boxed("Maximum non-orthogonality", self.nonorth))
+        self.sensitivity = _table(["output", "sensitivity (\u00b1 1\u03c3)"])
+        left.addWidget(_boxed("Effective sensitivities", self.sensitivity))
+        self.gates = _table(["gate", "result", "value", "limit", "reason"])
+        left.addWidget(_boxed("Quality gates", self.gates))
+        left.addStretch(1)
+
+        self.plot_tabs = QTabWidget()
+        self.plot_widgets: dict[str, pg.GraphicsLayoutWidget] = {}
+        for name in PLOT_TABS:
+            w = pg.GraphicsLayoutWidget()
+            w.setBackground(plots.palette("dark").background)
+            self.plot_widgets[name] = w
+            self.plot_tabs.addTab(w, name)
+        splitter.addWidget(self.plot_tabs)
+        splitter.setStretchFactor(0, 0)
+        splitter.setStretchFactor(1, 1)
+        splitter.setSizes([520, 740])
+        self.show_results(None, None)
+
+    # ------------------------------------------------------------------------- content
+    def show_results(
+        self, calibration: dict[str, Any] | None, figures: Figures | None, source: str = ""
+    ) -> None:
+        """Show a calibration (None: the empty page) and its figures (None: no plots)."""
+        self.calibration = calibration
+        self.figures = figures
+        if calibration is None:
+            self.stack.setCurrentIndex(0)
+            return
+        self.stack.setCurrentIndex(1)
+        m = ResultsModel(calibration)
+        verdict = m.verdict()
+        ok = all(g.passed for g in m.gates())
+        self.verdict.setText(verdict[0].upper() + verdict[1:])
+        self.verdict.setStyleSheet(f"color: {'#2e7d32' if ok else '#c62828'};")
+        created = calibration.get("created", "")
+        self.source.setText(
+            f"Sensor '{calibration.get('sensor_id', '')}', {created}. {source}".strip()
+        )
+        _fill(self.table, [list(r) for r in m.table_rows()])
+        _fill(self.directions, m.direction_rows())
+        paper = dict(m.paper_angle_rows())
+        _fill(
+            self.angles,
+            [[_theta(name), value, paper.get(name, "n/a")] for name, value in m.angle_rows()],
+        )
+        before, after = m.nonorthogonality()
+        self.nonorth.setText(f"before calibration: {before}\nafter calibration: {after}")
+        _fill(self.sensitivity, [list(r) for r in m.sensitivity_rows()])
+        gate_rows = m.gates()
+        _fill(
+            self.gates,
+            [
+                [g.name, "pass" if g.passed else "FAIL", g.value, g.limit, g.reason]
+                for g in gate_rows
+            ],
+        )
+        for r, g in enumerate(gate_rows):
+            item = self.gates.item(r, 1)
+            item.setForeground(QColor("#2e7d32" if g.passed else "#c62828"))
+            f = item.font()
+            f.setBold(True)
+            item.setFont(f)
+        self._draw_plots(calibration, figures)
+
+    def _draw_plots(self, calibration: dict[str, Any], figures: Figures | None) -> None:
+        for w in self.plot_widgets.values():
+            w.clear()
+        if figures is None:
+            for name, w in self.plot_widgets.items():
+                w.addLabel(f"{name}: no plot data (only calibration.json was loaded)")
+            return
+        theme = "dark"
+        builders: dict[str, Callable[[pg.GraphicsLayout], bool]] = {
+            "Sweep": lambda lay: (
+                bool(plots.build_sweep_layout(lay, figures.sweep, theme))
+                if figures.sweep
+                else False
+            ),
+            "Noise": lambda lay: _noise(lay, figures, calibration),
+            "Azimuth (Fig. 3)": lambda lay: (
+                bool(plots.build_azimuth_layout(lay, figures.azimuth, theme))
+                if figures.azimuth is not None
+                else False
+            ),
+            "Heading error": lambda lay: _single(lay, plots.plot_heading_error, figures.azimuth),
+            "Reference": lambda lay: _single(
+                lay, plots.plot_reference_residuals, figures.reference
+            ),
+        }
+        for name, build in builders.items():
+            layout = self.plot_widgets[name].ci
+            if not build(layout):
+                layout.addLabel(f"{name}: this step did not run", color="#bbbbbb")
+
+
+def _noise(layout: pg.GraphicsLayout, figures: Figures, calibration: dict[str, Any]) -> bool:
+    if figures.noise is None:
+        return False
+    plot = layout.addPlot()
+    at_1hz = calibration.get("noise", {}).get("density_t_per_rthz_at_1hz")
+    plots.plot_noise(plot, figures.noise, "dark", at_1hz)
+    return True
+
+
+def _single(layout: pg.GraphicsLayout, build: Callable[..., None], data: Any) -> bool:
+    if data is None:
+        return False
+    build(layout.addPlot(), data, "dark")
+    return True
+
+
+def _theta(name: str) -> str:
+    return "\u03b8" + name.removeprefix("theta")
+
+
+def _table(headers: list[str]) -> QTableWidget:
+    t = QTableWidget(0, len(headers))
+    t.setHorizontalHeaderLabels(headers)
+    t.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
+    t.setSelectionMode(QAbstractItemView.SelectionMode.ContiguousSelection)
+    t.setWordWrap(True)
+    t.verticalHeader().setVisible(False)
+    t.setVerticalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+    t.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Fixed)
+    header = t.horizontalHeader()
+    header.setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
+    header.setStretchLastSection(True)
+    return t
+
+
+def _boxed(title: str, w: QWidget, vertical_header: bool = False) -> QGroupBox:
+    box = QGroupBox(title)
+    lay = QHBoxLayout(box)
+    lay.setContentsMargins(6, 6, 6, 6)
+    lay.addWidget(w)
+    if vertical_header and isinstance(w, QTableWidget):
+        w.verticalHeader().setVisible(True)
+    return box
+
+
+def _fill(t: QTableWidget, rows: list[list[str]]) -> None:
+    t.setRowCount(len(rows))
+    for r, row in enumerate(rows):
+        for c, text in enumerate(row):
+            item = QTableWidgetItem(text)
+            item.setToolTip(text)
+            t.setItem(r, c, item)
+    t.resizeRowsToContents()
+    height = t.horizontalHeader().height() + 2 * t.frameWidth()
+    height += sum(t.rowHeight(r) for r in range(t.rowCount()))
+    if t.horizontalScrollBar().isVisible():
+        height += t.horizontalScrollBar().height()
+    t.setFixedHeight(height)
