@@ -17,8 +17,11 @@ per-sample noise. The two ends are trimmed independently, so a sweep that satura
 only keeps the other side. The noise is estimated apart from any curvature: it is the pooled rms
 residual of straight lines fitted within each bin of the inner half, so white and 1/f noise,
 quantisation and hysteresis between the passes of the sweep all count as noise while the
-nonlinearity does not. The range is resolved to one bin (2 % of the applied range by default)
-and errs on the short side.
+nonlinearity does not; it is never taken below the quantisation noise ``LSB / sqrt(12)`` of the
+output (the LSB found as the step between its distinct values). Each end of the range is
+resolved to one bin (2 % of the applied range by default, reported as ``range_resolution_t``).
+A range narrower than 10 bins is searched again with finer bins across it (a zoom, at least 4
+samples per bin); if it still spans fewer than 10 bins the sweep is rejected as mostly saturated.
 """
 
 from __future__ import annotations
