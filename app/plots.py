@@ -114,13 +114,15 @@ def display_unit(values_t: npt.ArrayLike) -> tuple[float, str]:
 
 
 def display_unit_v(values_v: npt.ArrayLike) -> tuple[float, str]:
-    """Return (scale, unit) to show volt values: multiply by scale; "V", "mV" or "uV"."""
+    """Return (scale, unit) to show volt values: multiply by scale; "V", "mV", "uV" or "nV"."""
     peak = _max_abs(values_v)
     if peak == 0.0 or peak >= 1.0:
         return 1.0, "V"
     if peak >= 1e-3:
         return 1e3, "mV"
-    return 1e6, "uV"
+    if peak >= 1e-6:
+        return 1e6, "uV"
+    return 1e9, "nV"
 
 
 def pretty_unit(unit: str) -> str:
@@ -158,6 +160,7 @@ def _reset(plot: pg.PlotItem, theme: Theme) -> Palette:
         axis.setPen(pg.mkPen(pal.foreground))
         axis.setTextPen(pg.mkPen(pal.foreground))
         axis.setTicks(None)
+        axis.enableAutoSIPrefix(False)  # units are chosen here; no extra "(x0.001)" scaling
     plot.showAxis("right", False)
     plot.showAxis("top", False)
     plot.getViewBox().setMouseEnabled(x=True, y=True)
@@ -648,7 +651,7 @@ def plot_heading_error(plot: pg.PlotItem, azimuth: AzimuthCurves, theme: Theme =
         symbolSize=5,
         symbolPen=None,
         symbolBrush=pg.mkBrush(pal.muted),
-        name=f"before: max {np.max(np.abs(before)):.2f}°",
+        name=f"before: max {_fmt(float(np.max(np.abs(before))), 3)}°",
     )
     plot.plot(
         angle,
@@ -658,7 +661,7 @@ def plot_heading_error(plot: pg.PlotItem, azimuth: AzimuthCurves, theme: Theme =
         symbolSize=5,
         symbolPen=None,
         symbolBrush=pg.mkBrush(pal.axes[2]),
-        name=f"after: max {np.max(np.abs(after)):.2f}°",
+        name=f"after: max {_fmt(float(np.max(np.abs(after))), 3)}°",
     )
     plot.addItem(pg.InfiniteLine(pos=0.0, angle=0, pen=_pen(pal.guide, 1.0)))
     _legend(plot, pal, "tl", columns=2)

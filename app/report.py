@@ -247,11 +247,23 @@ def _num(value: object, spec: str = ".6g", unit: str = "") -> str:
     return f"{text}{unit}" if unit == "°" else f"{text} {unit}"
 
 
+def _sentence(parts: Iterable[str]) -> str:
+    """Join clauses with semicolons into a sentence: first letter upper case, a full stop."""
+    text = "; ".join(parts)
+    return text[:1].upper() + text[1:] + "."
+
+
 def _pm(value: object, sigma: object, spec: str, unit: str) -> str:
-    """Return "value ± sigma unit" (sigma omitted when unknown)."""
-    if _as_float(sigma) is None:
+    """Return "value ± sigma unit", both to the decimal of sigma's second significant digit
+    (``spec`` formats the value when sigma is unknown, zero or not finite)."""
+    v, s = _as_float(value), _as_float(sigma)
+    if s is None:
         return _num(value, spec, unit)
-    return f"{_num(value, spec)} ± {_num(sigma, spec, unit)}"
+    if v is None or not (math.isfinite(s) and s > 0 and math.isfinite(v)):
+        return f"{_num(value, spec)} ± {_num(sigma, spec.lstrip('+'), unit)}"
+    decimals = min(12, max(0, 1 - math.floor(math.log10(s))))
+    sign = "+" if spec.startswith("+") else ""
+    return f"{_num(v, f'{sign}.{decimals}f')} ± {_num(s, f'.{decimals}f', unit)}"
 
 
 def _tesla(value: object, digits: int = 4) -> str:
@@ -343,13 +355,17 @@ def _identity_section(cal: Mapping[str, Any]) -> str:
     identity = cal.get("identity")
     if isinstance(identity, Mapping):
         rows += [(f"{_e(k)}", _leaf(v)) for k, v in _flatten(identity)]
-    body = _table(["", ""], ([f"<th>{k}</th>", v] for k, v in rows), "keyvalue")
+    body = "<div>" + _table(["", ""], ([f"<th>{k}</th>", v] for k, v in rows), "keyvalue")
+    body += "</div>"
     if isinstance(bench, Mapping):
         details = [(k, v) for k, v in _flatten(bench) if k != "name"]
         if details:
-            body += "<h3>Bench configuration</h3>" + _table(
-                ["key", "value"], ([_e(k), _leaf(v)] for k, v in details), "compact"
+            body += (
+                "<div><h3>Bench configuration</h3>"
+                + _table(["key", "value"], ([_e(k), _leaf(v)] for k, v in details), "compact")
+                + "</div>"
             )
+    body = f'<div class="side">{body}</div>'
     return _section("identity", "Sensor, bench and software", body)
 
 
@@ -431,7 +447,7 @@ def _model_section(cal: Mapping[str, Any], plots: list[Plot]) -> str:
         + '<div class="side">'
         + "".join(f"<div>{b}</div>" for b in blocks)
         + "</div>"
-        + (f"<p>{'; '.join(facts).capitalize()}.</p>" if facts else "")
+        + (f"<p>{_sentence(facts)}</p>" if facts else "")
         + _figures_html(plots)
     )
     return _section("model", "Calibration model", body)
@@ -540,13 +556,13 @@ def _sweep_section(cal: Mapping[str, Any], plots: list[Plot]) -> str:
                 [
                     f"<th>{head}</th>",
                     _num(_at(sweep.get("sensitivity_v_per_t"), i), ".2f", "V/T"),
-                    _num(_at(sweep.get("r_squared"), i), ".6f"),
+                    _one_minus(_at(sweep.get("r_squared"), i)),
                     _num(_at(sweep.get("nonlinearity_pct"), i), ".4f", "%"),
                     _range(_at(ranges, i)),
                     _num(_at(saturated, i)),
                 ]
             )
-        head = ["axis", "sensitivity", "R²", "nonlinearity", "linear range", "saturated"]
+        head = ["axis", "sensitivity", "1 − R²", "nonlinearity", "linear range", "saturated"]
         if ranges is None:
             head, rows = head[:4], [r[:4] for r in rows]
         body += (
@@ -558,6 +574,12 @@ def _sweep_section(cal: Mapping[str, Any], plots: list[Plot]) -> str:
         )
     body += _figures_html(plots)
     return _section("sweep", "Sensitivity sweep", body)
+
+
+def _one_minus(r_squared: object) -> str:
+    """Return 1 - R^2 in scientific notation: R^2 itself reads 1.000000 for a good line."""
+    x = _as_float(r_squared)
+    return _num(r_squared) if x is None else _num(1.0 - x, ".2e")
 
 
 def _range(value: object) -> str:
@@ -596,7 +618,7 @@ def _noise_section(cal: Mapping[str, Any], plots: list[Plot]) -> str:
             facts.append(
                 f"relative 1σ of each density {_num(100 * noise['relative_uncertainty'], '.1f')} %"
             )
-        body += f"<p>{'; '.join(facts).capitalize()}.</p>" + _table(
+        body += f"<p>{_sentence(facts)}</p>" + _table(
             ["output", *(f"at {label}" for label, _ in columns)],
             (
                 [f"<th>{_OUTPUTS[i]}</th>", *(_pt(_at(noise.get(key), i)) for _, key in columns)]
@@ -743,8 +765,8 @@ def render_report(
         '<html lang="en"><head><meta charset="utf-8">'
         f"<title>Calibration certificate: {sensor} ({created})</title>"
         f"<style>{_CSS}</style></head><body>"
-        f"<header><h1>Calibration certificate: tri-axis fluxgate {sensor}</h1>"
-        f'<p class="subtitle">Calibrated {created} with fluxcal '
+        f"<header><h1>Calibration certificate: {sensor}</h1>"
+        f'<p class="subtitle">Tri-axis fluxgate magnetometer, calibrated {created} with fluxcal '
         f"{_e(cal.get('software_version', ''))}</p>{banner}{_verdict(cal)}</header>"
         + "".join(p for p in parts if p)
         + "<footer>Model and conventions: B = A (V − o), A = M<sup>−1</sup>, rows of M are "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -93,7 +94,8 @@ def test_display_unit_picks_the_unit_of_the_largest_magnitude(
 
 
 @pytest.mark.parametrize(
-    ("values", "unit"), [(0.25, "mV"), (1.5, "V"), (-3e-4, "uV"), ([2e-3, -0.05], "mV")]
+    ("values", "unit"),
+    [(0.25, "mV"), (1.5, "V"), (-3e-4, "uV"), ([2e-3, -0.05], "mV"), (4e-7, "nV")],
 )
 def test_display_unit_v(values: Any, unit: str) -> None:
     assert plots.display_unit_v(values)[1] == unit
@@ -315,7 +317,7 @@ def test_heading_error_plot(view: Any, results: Any) -> None:
     assert len(_curves(plot)) == 2
     _assert_labelled(plot, "deg", "deg")
     before = calibration["azimuth"]["heading_error_deg"]["before"]
-    assert _legend_names(plot)[0] == f"before: max {before:.2f}°"
+    assert _legend_names(plot)[0] == f"before: max {before:.3g}°"
     _save(view, "heading_error_light")
 
 
@@ -337,6 +339,23 @@ def test_reference_residuals(view: Any, results: Any) -> None:
     assert len(items) == 3
     np.testing.assert_allclose(items[0].getData()[1], figures.reference.residual_v[0] * 1e6)
     assert _label(plot, "left").endswith("(µV)")
+    _save(view, "reference_residuals_dark")
+
+
+def test_sub_microvolt_residuals_get_nanovolts_and_no_extra_axis_scaling(
+    view: Any, results: Any
+) -> None:
+    """A good fit on the simulated bench leaves residuals of a few 100 nV."""
+    _, figures = results
+    reference = copy.deepcopy(figures.reference)
+    reference.residual_v *= 0.1  # 1.5 uV -> 150 nV
+    plot = view.addPlot()
+    plots.plot_reference_residuals(plot, reference, "light")
+    view.show()
+    assert _label(plot, "left").endswith("(nV)")
+    axis = plot.getAxis("left")
+    assert not axis.autoSIPrefix and axis.autoSIPrefixScale == 1.0
+    assert "x0.001" not in axis.labelString()
     assert _label(plot, "bottom") == "reference state"  # categories: no unit
     ticks = [t[1] for t in plot.getAxis("bottom")._tickLevels[0]]
     assert ticks == figures.reference.labels

@@ -212,7 +212,7 @@ def test_everything_from_a_file_is_escaped(qapp: Any, tmp_path: Path) -> None:
     assert text.count(escaped) >= 12
     # attributes stay well formed: every image still parses with its four attributes
     assert len(_pngs(text)) == text.count("<img ") == 10
-    assert f"<h1>Calibration certificate: tri-axis fluxgate {escaped}" in text
+    assert f"<h1>Calibration certificate: {html.escape(HOSTILE)}</h1>" in text
 
 
 @pytest.mark.parametrize(
@@ -248,6 +248,34 @@ def test_odd_values_do_not_break_the_report(qapp: Any) -> None:
     assert "<td>36.0 pT/√Hz</td>" in text
     assert "<td>flag</td><td>yes</td><td>—</td>" in text
     assert "R²" in text and text.count("<td>—</td>") >= 4  # r_squared unreadable: dashes
+
+
+@pytest.mark.parametrize(
+    ("value", "sigma", "spec", "unit", "text"),
+    [
+        (2034.92131, 0.00312, ".2f", "V/T", "2034.9213 ± 0.0031 V/T"),
+        (93.01104, 0.004, ".4f", "°", "93.0110 ± 0.0040°"),
+        (-0.0432, 0.0726, "+.4f", "µV", "−0.043 ± 0.073 µV"),
+        (1.5, 0.25, "+.4f", "mV", "+1.50 ± 0.25 mV"),
+        (1234.0, 56.0, ".2f", "V/T", "1234 ± 56 V/T"),
+        (2.0, None, ".3f", "V", "2.000 V"),
+        (2.0, 0.0, ".3f", "V", "2.000 ± 0.000 V"),
+        ("nan", 0.1, ".3f", "V", "NaN ± 0.100 V"),
+    ],
+)
+def test_value_and_sigma_are_rounded_to_two_digits_of_sigma(
+    value: object, sigma: object, spec: str, unit: str, text: str
+) -> None:
+    assert report._pm(value, sigma, spec, unit) == text
+
+
+def test_offsets_carry_their_sigma_and_r_squared_shows_its_distance_from_1(qapp: Any) -> None:
+    calibration, _ = make_results()
+    calibration["uncertainty"]["offset_v"] = [1.2e-6, 0.9e-6, 1.1e-6]
+    calibration["sweep"]["r_squared"] = [1 - 2.3e-9, 1 - 4.1e-9, 0.99]
+    text = report.render_report(calibration, None, None)
+    assert "+1.5000 ± 0.0012 mV" in text and "−0.80000 ± 0.00090 mV" in text
+    assert "<td>2.30e−09</td>" in text and "<td>1.00e−02</td>" in text
 
 
 def test_a_worker_thread_gets_a_clear_error(qapp: Any, tmp_path: Path) -> None:
