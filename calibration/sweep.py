@@ -168,7 +168,7 @@ def _within_bin_noise(
     return np.maximum(np.sqrt(pooled), floor)
 
 
-def _quantum(v: FloatArray) -> FloatArray:
+def output_quantum_v(v: FloatArray) -> FloatArray:
     """Return the (3,) step between adjacent output levels (an ADC's LSB), 0 if continuous.
 
     The 10th percentile of the gaps between the sorted distinct values of each output: for
@@ -352,7 +352,7 @@ def analyze_sweep(
     # Floor for sigma: the quantisation noise LSB / sqrt(12) of each output (a DAQ's LSB is often
     # larger than the sensor's noise per sample), and rounding level for exact synthetic data.
     sigma_floor = np.maximum(
-        _quantum(v) / np.sqrt(12.0),
+        output_quantum_v(v) / np.sqrt(12.0),
         64.0 * np.finfo(np.float64).eps * max(float(np.abs(v).max()), 1e-300),
     )
     # Zoom: a linear range of few bins cannot show a knee inside a bin, so search again with

@@ -157,7 +157,7 @@ def analyze_records(
             "value means a weak or dead axis or nearly parallel axes",
         )
     )
-    gates.append(_residual_gate(fields, means, sigma, g.max_residual_ratio))
+    gates.append(_residual_gate(ref, fields, means, sigma, g.max_residual_ratio))
     gates.append(_readback_gate(records, g.max_readback_error_a))
     gates.append(_saturation_gate(records, g.saturation_margin))
 
@@ -425,8 +425,27 @@ def _state_sigma(sems: np.ndarray) -> np.ndarray | None:
     return sems
 
 
+def quantization_floor_v(rec: StepRecord, sems: np.ndarray) -> np.ndarray:
+    """Return (3,) the bias a quantizer can leave in a state mean despite the averaging.
+
+    With per-sample noise sigma on a quantizer of step q, the mean's error is periodic in the
+    input with amplitude (q / pi) exp(-2 pi^2 sigma^2 / q^2) (the first Fourier term); it does
+    not shrink with more samples. q is read off the data (the step between output levels).
+    """
+    q = sweep.output_quantum_v(rec.raw_v)
+    n = np.array([max(s.stop - s.start, 1) for s in rec.states], dtype=np.float64)
+    sigma = np.median(sems * np.sqrt(n)[None, :], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = q / math.pi * np.exp(-2 * math.pi**2 * sigma**2 / q**2)
+    return np.where(q > 0, floor, 0.0)
+
+
 def _residual_gate(
-    fields: np.ndarray, means: np.ndarray, sigma: np.ndarray | None, limit: float
+    rec: StepRecord,
+    fields: np.ndarray,
+    means: np.ndarray,
+    sigma: np.ndarray | None,
+    limit: float,
 ) -> dict[str, Any]:
     name = "fit residuals against the noise"
     if fields.shape[1] < 5:
@@ -441,7 +460,7 @@ def _residual_gate(
             limit,
             f"residual rms {np.max(res) * 1e6:.2f} uV; no noise estimate to compare",
         )
-    noise_v = np.sqrt(np.mean(sigma**2, axis=1))
+    noise_v = np.sqrt(np.mean(sigma**2, axis=1) + quantization_floor_v(rec, sigma) ** 2)
     # the rms residual of an N-state fit with 4 parameters is sqrt((N-4)/N) of the noise
     dof_scale = math.sqrt((fields.shape[1] - 4) / fields.shape[1])
     ratio = float(np.max(res / (noise_v * dof_scale)))
@@ -450,7 +469,8 @@ def _residual_gate(
         ratio <= limit,
         ratio,
         limit,
-        f"worst axis residual is {ratio:.2f} x the noise of a state mean (limit {limit:g}); "
+        f"worst axis residual is {ratio:.2f} x the noise of a state mean, quantization "
+        f"included (limit {limit:g}); "
         "more means a nonlinear sensor, a moving field or a wrong coil constant",
     )
 

@@ -54,6 +54,7 @@ class SweepStep:
     amplitude_t: float = 100e-6  # peak field of the sine
     periods: float = 2.0
     setpoint_rate_hz: float = 50.0  # supply steps per second when there is no hardware AO
+    settle_s: float = 0.5  # at zero field before each axis, so earlier steps have decayed
     axes: tuple[str, ...] = ("x", "y", "z")
 
     def validate(self) -> None:
@@ -61,6 +62,7 @@ class SweepStep:
         _positive("amplitude_t", self.amplitude_t)
         if self.amplitude_t > 1e-3:
             raise ConfigError(f"amplitude_t = {self.amplitude_t} T is above 1 mT; use tesla.")
+        _non_negative("settle_s", self.settle_s)
         if self.periods < 2:
             raise ConfigError(f"periods = {self.periods}; the sweep needs at least 2 periods.")
         if self.setpoint_rate_hz < 40:

@@ -182,7 +182,8 @@ class Sequence:
         per_setpoint = max(1, round(self.bench.daq.rate_hz / cfg.setpoint_rate_hz))
         for n, axis in enumerate(cfg.axes):
             j = AXES[axis]
-            self._drain()
+            self._last_field = np.zeros(3)
+            self._wait(rec, clock.now() + cfg.settle_s, n / len(cfg.axes))
             start = self._samples(rec)
             t0 = clock.now()
             setpoint = np.zeros(3)
@@ -301,20 +302,14 @@ class Sequence:
         self._progress(rec.name, frac)
         return block
 
-    def _drain(self) -> None:
-        """Read and record until the samples reach the present on the bench's clock."""
-        rec = self.records[self._current_step()]
-        now = self.bench.clock.now()
+    def _wait(self, rec: StepRecord, t_ready_s: float, frac: float) -> None:
+        """Read and record (as settling) until the samples reach ``t_ready_s``."""
         while True:
-            block = self._read(rec, None, self._last_field, self._last_frac)
-            if block.t0_s + block.n / block.rate_hz >= now:
+            block = self._read(rec, None, self._last_field, frac)
+            if block.t0_s + block.n / block.rate_hz >= t_ready_s:
                 return
 
-    def _current_step(self) -> str:
-        return next(reversed(self.records))
-
     _last_field: np.ndarray | None = None
-    _last_frac = 0.0
 
     def _hold(
         self,
@@ -333,14 +328,9 @@ class Sequence:
             setpoint = field_t / self._k
             coil.ramp_to(setpoint)
         self._last_field = None if field_t is None else np.asarray(field_t, dtype=np.float64)
-        self._last_frac = frac0
         t_ready = self.bench.clock.now() + settle_s
         planned = self._planned_state_s(rec.name)
-        # discard (but record) everything up to the end of the settling time
-        while True:
-            block = self._read(rec, None, self._last_field, frac0)
-            if block.t0_s + block.n / block.rate_hz >= t_ready:
-                break
+        self._wait(rec, t_ready, frac0)  # recorded, but outside the averaging window
         self._consolidate(rec)
         t = rec.t_s
         start = int(np.searchsorted(t, t_ready))
@@ -378,7 +368,7 @@ class Sequence:
             n = len(reference_directions(p))
             return n * (p.reference.settle_s + p.reference.average_s + 0.5)
         if step == "sweep":
-            return len(p.sweep.axes) * p.sweep.periods / p.sweep.frequency_hz
+            return len(p.sweep.axes) * (p.sweep.periods / p.sweep.frequency_hz + p.sweep.settle_s)
         if step == "noise":
             return p.noise.duration_s + 0.5
         if step == "azimuth":

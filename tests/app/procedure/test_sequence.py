@@ -1,0 +1,210 @@
+"""The calibration sequence end to end on the virtual bench: truth recovered, coils always safe."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from app.procedure.analysis import analyze_records
+from app.procedure.events import Event, StepStarted
+from app.procedure.sequence import Sequence
+from app.procedure.session import SessionWriter, read_session
+from app.runner import session_meta
+from calibration.geometry import axis_geometry
+from instruments.errors import LinkError
+from tests.app.procedure.benches import OTHER_SENSOR, SHORT, SimRig, rig
+
+
+def run(r: SimRig, tmp_path, procedure=SHORT, on_event=None, abort=None):
+    with SessionWriter(tmp_path / "session.h5", session_meta(procedure, r.bench.meta())) as s:
+        return Sequence(r.bench, procedure, s, on_event=on_event, abort=abort).run()
+
+
+def coils_safe(r: SimRig) -> bool:
+    """The bench's own state (not the driver's word): zero current, outputs off."""
+    return bool(np.all(r.sim.bench.coil_currents_a() == 0) and not any(r.sim.bench.output_on()))
+
+
+def quantization_bias_v(r: SimRig, range_v: float) -> float:
+    """Bound on the bias that quantization leaves in a mean of noisy samples.
+
+    For Gaussian noise sigma on a quantizer of step q the mean's error is periodic in the input
+    with amplitude (q / pi) exp(-2 pi^2 sigma^2 / q^2) (first Fourier term; the others are
+    far smaller), so that is the bound, with sigma the per-sample noise before the quantizer.
+    """
+    t = r.truth
+    q = 2 * range_v / 2**t.bits
+    sigma = math.sqrt(t.input_noise_v**2 + float(np.min(t.noise_v_per_rthz)) ** 2 * 500.0)
+    return q / math.pi * math.exp(-2 * math.pi**2 * sigma**2 / q**2)
+
+
+@pytest.mark.parametrize("scenario", [None, OTHER_SENSOR], ids=["paper", "other-sensor"])
+def test_full_run_recovers_the_scenario_truth(scenario, tmp_path):
+    r = rig(scenario)
+    result = run(r, tmp_path)
+    assert result.status == "complete", result.error
+    assert coils_safe(r)
+    cal = result.calibration
+    truth = r.truth
+    true_geo = axis_geometry(truth.matrix_v_per_t)
+    unc = cal["uncertainty"]
+    field_t = SHORT.reference.field_t
+    bias_v = quantization_bias_v(r, cal["table"] and result.records["reference"].attrs["range_v"])
+    # M = (V+ - V-) / (2B) per column: a bias b in each mean moves an entry by <= b / B, so
+    # S_i (a row norm) by <= sqrt(3) b / B and an angle by <= sqrt(6) b / (B S) rad.
+    s = np.asarray(cal["sensitivity_v_per_t"])
+    s_tol = 5 * np.asarray(unc["sensitivity_v_per_t"]) + math.sqrt(3) * bias_v / field_t
+    np.testing.assert_array_less(np.abs(s - true_geo.sensitivity), s_tol)
+    thetas = np.array(list(cal["axis_angles_deg"].values()))
+    th_sigma = np.array(list(unc["axis_angles_deg"].values()))
+    th_tol = 5 * th_sigma + np.degrees(math.sqrt(6) * bias_v / (field_t * s.min()))
+    np.testing.assert_array_less(np.abs(thetas - true_geo.inter_axis_angles_deg), th_tol)
+    # the offsets: reversal's o carries M b_ambient, and the ambient is zero in both scenarios
+    o_tol = 5 * np.asarray(unc["offset_v"]) + bias_v
+    np.testing.assert_array_less(np.abs(np.asarray(cal["offset_v"]) - truth.offset_v), o_tol)
+    # the reported uncertainty is the noise-limited one, not inflated: sigma(S_i) from
+    # sigma_mean sqrt(2) / (2 B) per entry, sigma_mean = noise per sample / sqrt(samples)
+    n = SHORT.reference.average_s * truth_rate(r)
+    per_sample_v = np.sqrt(truth.input_noise_v**2 + truth.noise_v_per_rthz**2 * truth_rate(r) / 2)
+    expected = per_sample_v / math.sqrt(n) * math.sqrt(2) / (2 * field_t)
+    ratio = np.asarray(unc["sensitivity_v_per_t"]) / expected
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio  # quantization adds up to ~sqrt(2)
+
+    # after calibration the axes are orthogonal to within the noise
+    assert cal["nonorthogonality_deg"]["after"] < 0.01
+    # the heading follows the stage: noise and quantization bias allow ~0.001 deg here
+    assert cal["azimuth"]["heading_error_deg"]["after"] < 0.01
+    assert cal["azimuth"]["field_magnitude_t"]["after_std"] < 1e-9
+    np.testing.assert_allclose(
+        cal["azimuth"]["field_magnitude_t"]["after_mean"],
+        np.linalg.norm(truth.earth_field_t),
+        rtol=1e-4,
+    )
+    assert all(g["passed"] for g in cal["gates"]), cal["gates"]
+
+
+def truth_rate(r: SimRig) -> float:
+    return r.bench.daq.rate_hz
+
+
+def test_paper_sensor_before_calibration_is_off_by_degrees(tmp_path):
+    r = rig()
+    cal = run(r, tmp_path).calibration
+    assert cal["nonorthogonality_deg"]["before"] == pytest.approx(3.01, abs=0.01)
+    assert cal["azimuth"]["heading_error_deg"]["before"] > 1.0
+    # the paper's three-field method on the same data agrees here: ideal coil, no offsets
+    paper = cal["paper_method"]["axis_angles_deg"]
+    for key, value in cal["axis_angles_deg"].items():
+        assert paper[key] == pytest.approx(value, abs=0.01)
+
+
+def test_noise_density_matches_the_scenario_and_the_daq_floor(tmp_path):
+    r = rig()
+    cal = run(r, tmp_path).calibration
+    t = r.truth
+    fs = r.bench.daq.rate_hz
+    range_v = float(r.bench.daq.range_v)
+    q = 2 * range_v / 2**t.bits
+    # what reaches the DAQ: sensor noise, the DAQ's input noise and its quantization noise,
+    # all white here (no 1/f corner in the paper scenario), one-sided over fs / 2
+    floor_v = np.sqrt(t.noise_v_per_rthz**2 + (t.input_noise_v**2 + q**2 / 12) / (fs / 2))
+    expected_t = floor_v / t.sensitivity_v_per_t
+    got = np.asarray(cal["noise"]["density_t_per_rthz_at_1hz"])
+    rel = cal["noise"]["relative_sigma_at_1hz"]
+    np.testing.assert_array_less(np.abs(got / expected_t - 1), 4 * rel)
+
+
+@pytest.mark.parametrize("step", ["connect", "reference", "sweep", "noise", "azimuth"])
+def test_abort_in_each_step_leaves_coils_off_and_the_session_readable(step, tmp_path):
+    r = rig()
+    abort = threading.Event()
+    seen = []
+
+    def on_event(event: Event) -> None:
+        if isinstance(event, StepStarted):
+            seen.append(event.step)
+            if event.step == step:
+                abort.set()
+
+    result = run(r, tmp_path, on_event=on_event, abort=abort)
+    assert result.status == "aborted"
+    assert coils_safe(r)
+    data = read_session(tmp_path / "session.h5")
+    names = list(data.steps)
+    assert names == seen
+    assert data.steps[step].status == "aborted"
+    assert all(data.steps[s].status == "complete" for s in names[:-1])
+    assert data.results is None
+
+
+def test_instrument_fault_mid_sweep_still_switches_the_coils_off(tmp_path):
+    r = rig()
+    coil = r.bench.coil
+    original = coil.set_currents
+    calls = {"n": 0}
+
+    def flaky(currents_a):
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise LinkError("coil supply axis x: link dropped (test)")
+        return original(currents_a)
+
+    coil.set_currents = flaky  # type: ignore[method-assign]
+    result = run(r, tmp_path, procedure=SHORT.with_steps(["sweep"]))
+    assert result.status == "failed"
+    assert isinstance(result.error, LinkError)
+    assert coils_safe(r)
+    data = read_session(tmp_path / "session.h5")
+    assert data.steps["connect"].status == "complete"
+    assert data.steps["sweep"].status == "aborted"
+
+
+def test_keyboard_interrupt_propagates_after_the_coils_are_off(tmp_path):
+    r = rig()
+
+    def on_event(event: Event) -> None:
+        if isinstance(event, StepStarted) and event.step == "reference":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(r, tmp_path, on_event=on_event)
+    assert coils_safe(r)
+
+
+def test_offline_analysis_of_the_session_gives_the_same_numbers(tmp_path):
+    r = rig(OTHER_SENSOR)
+    result = run(r, tmp_path)
+    data = read_session(tmp_path / "session.h5")
+    assert data.results is not None
+    again = analyze_records(data.steps, SHORT, r.bench.meta()).calibration
+    for key in (
+        "transfer_matrix_t_per_v",
+        "offset_v",
+        "axis_angles_deg",
+        "uncertainty",
+        "sweep",
+        "noise",
+        "azimuth",
+        "table",
+        "gates",
+        "paper_method",
+    ):
+        assert again[key] == result.calibration[key], key
+        assert data.results[key] == result.calibration[key], key
+
+
+def test_every_sample_is_in_the_session(tmp_path):
+    r = rig()
+    result = run(r, tmp_path, procedure=SHORT.with_steps(["reference"]))
+    data = read_session(tmp_path / "session.h5")
+    for name, rec in result.records.items():
+        got = data.steps[name]
+        np.testing.assert_array_equal(got.raw_v, rec.raw_v)
+        np.testing.assert_array_equal(got.t_s, rec.t_s)
+        assert np.all(np.diff(got.t_s) > 0)
+        # contiguous: one sample period apart, nothing dropped between blocks
+        np.testing.assert_allclose(np.diff(got.t_s), 1 / rec.rate_hz, rtol=1e-9)
+        assert [s.label for s in got.states] == [s.label for s in rec.states]
