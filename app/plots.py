@@ -25,7 +25,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 import pyqtgraph as pg
-from pyqtgraph.Qt import QtCore
+from pyqtgraph.Qt import QtCore, QtWidgets
 
 from app.procedure.figures import AzimuthCurves, NoiseSpectrum, ReferencePoints, SweepCurve
 
@@ -163,6 +163,7 @@ def _reset(plot: pg.PlotItem, theme: Theme) -> Palette:
         axis.enableAutoSIPrefix(False)  # units are chosen here; no extra "(x0.001)" scaling
     plot.showAxis("right", False)
     plot.showAxis("top", False)
+    plot.setContentsMargins(4, 4, 16, 4)  # room for the last tick label at the right edge
     plot.getViewBox().setMouseEnabled(x=True, y=True)
     return pal
 
@@ -208,6 +209,8 @@ def _legend_below(plot: pg.PlotItem, pal: Palette, columns: int) -> pg.LegendIte
     for item in plot.listDataItems():
         if item.name():
             legend.addItem(item, item.name())
+    # hug the entries instead of stretching over the whole width of the plot
+    legend.setSizePolicy(QtWidgets.QSizePolicy.Policy.Fixed, QtWidgets.QSizePolicy.Policy.Fixed)
     plot.layout.addItem(legend, 4, 1, alignment=QtCore.Qt.AlignmentFlag.AlignHCenter)
     plot._fluxcal_legend_below = legend  # so that the next _reset removes it
     return legend
@@ -336,7 +339,7 @@ def plot_sweep(plot: pg.PlotItem, curve: SweepCurve, theme: Theme = "dark") -> N
             pen=_pen(pal.foreground, 1.5, "dash"),
             name="least-squares fit" if i == 0 else None,
         )
-    title = f"Sweep along {axis}"
+    title = f"Sweep along {axis}"  # short: three of these share a row in the GUI
     if bounds is not None:
         region = pg.LinearRegionItem(
             values=(lo * b_scale, hi * b_scale),
@@ -347,11 +350,11 @@ def plot_sweep(plot: pg.PlotItem, curve: SweepCurve, theme: Theme = "dark") -> N
         region.setZValue(-10)
         plot.addItem(region)
         if abs(lo + hi) < 1e-3 * (hi - lo):
-            title += f"; linear range ±{_fmt(hi * b_scale, 3)} {pretty_unit(b_unit)} (shaded)"
+            title += f", linear range ±{_fmt(hi * b_scale, 3)} {pretty_unit(b_unit)}"
         else:
             title += (
-                f"; linear range {_fmt(lo * b_scale, 3)} to {_fmt(hi * b_scale, 3)} "
-                f"{pretty_unit(b_unit)} (shaded)"
+                f", linear range {_fmt(lo * b_scale, 3)} to {_fmt(hi * b_scale, 3)} "
+                f"{pretty_unit(b_unit)}"
             )
     corner = _empty_corner([x] * 3, ys, x_range, y_range)
     _legend(plot, pal, corner)

@@ -729,8 +729,10 @@ figure { margin: 0; } figure img { max-width: 100%; height: auto; border: 1px so
 figcaption { font-size: 0.85em; color: #444; }
 .side { display: flex; flex-wrap: wrap; gap: 24px; }
 footer { margin-top: 2em; font-size: 0.8em; color: #666; }
-@media print { body { max-width: none; margin: 0; } section { break-inside: avoid-page; }
-               figure { break-inside: avoid; } }
+@page { size: A4; margin: 12mm; }
+@media print { body { max-width: none; margin: 0; font-size: 10pt; }
+               table, figure, .verdict, .simulated { break-inside: avoid; }
+               h2, h3 { break-after: avoid; } }
 """
 
 
