@@ -614,10 +614,14 @@ def _noise_section(cal: Mapping[str, Any], plots: list[Plot]) -> str:
         facts = [f"coils off, {_num(noise.get('capture_s'), '.4g', 's')} record"]
         if "averages" in noise:
             facts.append(f"{_num(noise['averages'], '.0f')} Welch averages")
-        if _as_float(noise.get("relative_uncertainty")) is not None:
-            facts.append(
-                f"relative 1σ of each density {_num(100 * noise['relative_uncertainty'], '.1f')} %"
-            )
+        for key, what in (
+            ("relative_sigma_at_1hz", "relative 1σ of the density at 1 Hz"),
+            ("relative_uncertainty", "relative 1σ of each density"),
+        ):
+            rel = _as_float(noise.get(key))
+            if rel is not None:
+                facts.append(f"{what} {_num(100 * rel, '.1f')} %")
+                break
         body += f"<p>{_sentence(facts)}</p>" + _table(
             ["output", *(f"at {label}" for label, _ in columns)],
             (

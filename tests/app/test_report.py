@@ -278,6 +278,14 @@ def test_offsets_carry_their_sigma_and_r_squared_shows_its_distance_from_1(qapp:
     assert "<td>2.30e−09</td>" in text and "<td>1.00e−02</td>" in text
 
 
+def test_noise_facts_name_the_averages_and_the_relative_sigma(qapp: Any) -> None:
+    calibration, _ = make_results(steps=("noise",))
+    calibration["noise"].update(averages=11, relative_sigma_at_1hz=0.092)
+    text = report.render_report(calibration, None, None)
+    assert "Coils off, 120 s record; 11 Welch averages; relative 1σ of the density at 1 Hz" in text
+    assert "9.2 %" in text
+
+
 def test_a_worker_thread_gets_a_clear_error(qapp: Any, tmp_path: Path) -> None:
     calibration, figures = make_results(steps=("reference",))
     errors: list[BaseException] = []
