@@ -76,7 +76,7 @@ class BenchView(QWidget):
             "Changing it reconnects the simulated bench."
         )
         self.speed_note.setWordWrap(True)
-        self.speed_note.setStyleSheet("color: palette(mid);")
+        self.speed_note.setStyleSheet("color: #555555;")
         left.addWidget(self.speed_note)
 
         buttons = QHBoxLayout()
@@ -115,10 +115,12 @@ class BenchView(QWidget):
         v.addWidget(QLabel("Serial ports (coil supplies, turntable):"))
         self.ports = QListWidget()
         self.ports.setMinimumHeight(90)
+        self.ports.setMaximumHeight(160)
         v.addWidget(self.ports)
         v.addWidget(QLabel("NI-DAQmx devices:"))
         self.ni_devices = QListWidget()
         self.ni_devices.setMinimumHeight(60)
+        self.ni_devices.setMaximumHeight(100)
         v.addWidget(self.ni_devices)
         self.ni_message = QLabel("")
         self.ni_message.setWordWrap(True)

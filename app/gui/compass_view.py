@@ -61,7 +61,7 @@ class CompassView(QWidget):
         def title(text: str) -> QLabel:
             lab = QLabel(text)
             lab.setFont(caption)
-            lab.setStyleSheet("color: palette(mid);")
+            lab.setStyleSheet("color: #555555;")
             return lab
 
         right.addWidget(title("Heading of the sensor's x axis (clockwise from north)"))

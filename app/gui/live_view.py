@@ -58,23 +58,25 @@ class LiveView(QWidget):
         pal = palette("dark")
         outer = QHBoxLayout(self)
         outer.setContentsMargins(4, 4, 4, 4)
-        self.graphics = pg.GraphicsLayoutWidget()
-        self.graphics.setBackground(pal.background)
-        outer.addWidget(self.graphics, 1)
+        self.raw_graphics = pg.GraphicsLayoutWidget()
+        self.field_graphics = pg.GraphicsLayoutWidget()
+        for g in (self.raw_graphics, self.field_graphics):
+            g.setBackground(pal.background)
+            g.ci.setSpacing(2)
+            outer.addWidget(g, 1)
         self.raw_plots: list[pg.PlotItem] = []
         self.field_plots: list[pg.PlotItem] = []
         self.raw_curves: list[pg.PlotDataItem] = []
         self.field_curves: list[pg.PlotDataItem] = []
         colors = [*pal.axes, pal.magnitude]
-        # a 12-row grid: three raw charts of 4 rows beside four field charts of 3 rows
         for i, name in enumerate(RAW_NAMES):
-            plot = self.graphics.addPlot(row=4 * i, col=0, rowspan=4)
+            plot = self.raw_graphics.addPlot(row=i, col=0)
             self._style(plot, f"{name} (V)", i == 2)
             curve = plot.plot(pen=pg.mkPen(colors[i], width=1))
             self.raw_plots.append(plot)
             self.raw_curves.append(curve)
         for i, name in enumerate(FIELD_NAMES):
-            plot = self.graphics.addPlot(row=3 * i, col=1, rowspan=3)
+            plot = self.field_graphics.addPlot(row=i, col=0)
             self._style(plot, f"{name} (\u00b5T)", i == 3)
             curve = plot.plot(pen=pg.mkPen(colors[i], width=1))
             self.field_plots.append(plot)

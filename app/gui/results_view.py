@@ -33,7 +33,7 @@ from app import plots
 from app.gui.viewmodels import ResultsModel
 from app.procedure.figures import Figures
 
-PLOT_TABS = ("Sweep", "Noise", "Azimuth (Fig. 3)", "Heading error", "Reference")
+PLOT_TABS = ("Sweep and reference", "Noise", "Azimuth (Fig. 3)", "Heading error")
 
 
 class ResultsView(QWidget):
@@ -58,7 +58,7 @@ class ResultsView(QWidget):
         self.stack.addWidget(splitter)
         scroll = QScrollArea()
         scroll.setWidgetResizable(True)
-        scroll.setMinimumWidth(470)
+        scroll.setMinimumWidth(480)
         body = QWidget()
         left = QVBoxLayout(body)
         scroll.setWidget(body)
@@ -76,7 +76,7 @@ class ResultsView(QWidget):
         self.source.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
         left.addWidget(self.source)
 
-        self.table = _table(["quantity", "before", "after"])
+        self.table = _table(["quantity", "before", "after"], stretch=0)
         left.addWidget(_boxed("Before and after calibration (paper Table 1)", self.table))
         self.directions = _table(["\u03b1 (to x)", "\u03b2 (to y)", "\u03b3 (to z)"])
         self.directions.setVerticalHeaderLabels(["axis 1", "axis 2", "axis 3"])
@@ -94,7 +94,7 @@ class ResultsView(QWidget):
         left.addWidget(_boxed("Maximum non-orthogonality", self.nonorth))
         self.sensitivity = _table(["output", "sensitivity (\u00b1 1\u03c3)"])
         left.addWidget(_boxed("Effective sensitivities", self.sensitivity))
-        self.gates = _table(["gate", "result", "value", "limit", "reason"])
+        self.gates = _table(["gate", "result", "value", "limit", "reason"], stretch=4)
         left.addWidget(_boxed("Quality gates", self.gates))
         left.addStretch(1)
 
@@ -108,7 +108,7 @@ class ResultsView(QWidget):
         splitter.addWidget(self.plot_tabs)
         splitter.setStretchFactor(0, 0)
         splitter.setStretchFactor(1, 1)
-        splitter.setSizes([520, 740])
+        splitter.setSizes([580, 680])
         self.show_results(None, None)
 
     # ------------------------------------------------------------------------- content
@@ -166,11 +166,7 @@ class ResultsView(QWidget):
             return
         theme = "dark"
         builders: dict[str, Callable[[pg.GraphicsLayout], bool]] = {
-            "Sweep": lambda lay: (
-                bool(plots.build_sweep_layout(lay, figures.sweep, theme))
-                if figures.sweep
-                else False
-            ),
+            "Sweep and reference": lambda lay: _sweeps(lay, figures),
             "Noise": lambda lay: _noise(lay, figures, calibration),
             "Azimuth (Fig. 3)": lambda lay: (
                 bool(plots.build_azimuth_layout(lay, figures.azimuth, theme))
@@ -178,14 +174,38 @@ class ResultsView(QWidget):
                 else False
             ),
             "Heading error": lambda lay: _single(lay, plots.plot_heading_error, figures.azimuth),
-            "Reference": lambda lay: _single(
-                lay, plots.plot_reference_residuals, figures.reference
-            ),
         }
         for name, build in builders.items():
             layout = self.plot_widgets[name].ci
             if not build(layout):
                 layout.addLabel(f"{name}: this step did not run", color="#bbbbbb")
+            _compact_titles(layout)
+            view = self.plot_widgets[name]
+            view.setRange(view.range, padding=0, disableAutoPixel=False)  # re-fit the grid
+
+
+TITLE_SIZE = "9pt"
+
+
+def _compact_titles(layout: pg.GraphicsLayout, size: str = TITLE_SIZE) -> None:
+    """Set plot titles in a smaller font: a title sets its plot's minimum width, and at the
+    report's size two plots side by side would not fit the tab at 1280 px."""
+    for item in list(layout.items):
+        if isinstance(item, pg.PlotItem) and item.titleLabel.text:
+            item.titleLabel.setText(item.titleLabel.text, size=size)
+            item.layout.activate()  # now, not at the next event: the grid is re-fitted next
+    layout.layout.activate()
+
+
+def _sweeps(layout: pg.GraphicsLayout, figures: Figures) -> bool:
+    """Draw the sweep axes and the reference residuals in a 2 x 2 grid."""
+    if not figures.sweep and figures.reference is None:
+        return False
+    for k, curve in enumerate(figures.sweep[:3]):
+        plots.plot_sweep(layout.addPlot(row=k // 2, col=k % 2), curve, "dark")
+    if figures.reference is not None:
+        plots.plot_reference_residuals(layout.addPlot(row=1, col=1), figures.reference, "dark")
+    return True
 
 
 def _noise(layout: pg.GraphicsLayout, figures: Figures, calibration: dict[str, Any]) -> bool:
@@ -208,19 +228,43 @@ def _theta(name: str) -> str:
     return "\u03b8" + name.removeprefix("theta")
 
 
-def _table(headers: list[str]) -> QTableWidget:
-    t = QTableWidget(0, len(headers))
-    t.setHorizontalHeaderLabels(headers)
-    t.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
-    t.setSelectionMode(QAbstractItemView.SelectionMode.ContiguousSelection)
-    t.setWordWrap(True)
-    t.verticalHeader().setVisible(False)
-    t.setVerticalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
-    t.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Fixed)
-    header = t.horizontalHeader()
-    header.setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
-    header.setStretchLastSection(True)
-    return t
+class _FitTable(QTableWidget):
+    """A table as tall as its rows (inside the scroll area), re-fitted when its width changes."""
+
+    def __init__(self, headers: list[str], stretch: int) -> None:
+        super().__init__(0, len(headers))
+        self.setHorizontalHeaderLabels(headers)
+        self.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
+        self.setSelectionMode(QAbstractItemView.SelectionMode.ContiguousSelection)
+        self.setWordWrap(True)
+        self.verticalHeader().setVisible(False)
+        self.setVerticalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Fixed)
+        header = self.horizontalHeader()
+        for c in range(len(headers)):
+            mode = (
+                QHeaderView.ResizeMode.Stretch
+                if c == stretch
+                else QHeaderView.ResizeMode.ResizeToContents
+            )
+            header.setSectionResizeMode(c, mode)
+
+    def fit(self) -> None:
+        """Make the table exactly as tall as its header and rows."""
+        self.resizeRowsToContents()
+        height = self.horizontalHeader().height() + 2 * self.frameWidth()
+        height += sum(self.rowHeight(r) for r in range(self.rowCount()))
+        if self.height() != height:
+            self.setFixedHeight(height)
+
+    def resizeEvent(self, event: Any) -> None:
+        super().resizeEvent(event)
+        self.fit()
+
+
+def _table(headers: list[str], stretch: int = -1) -> _FitTable:
+    return _FitTable(headers, len(headers) - 1 if stretch < 0 else stretch)
 
 
 def _boxed(title: str, w: QWidget, vertical_header: bool = False) -> QGroupBox:
@@ -233,16 +277,11 @@ def _boxed(title: str, w: QWidget, vertical_header: bool = False) -> QGroupBox:
     return box
 
 
-def _fill(t: QTableWidget, rows: list[list[str]]) -> None:
+def _fill(t: _FitTable, rows: list[list[str]]) -> None:
     t.setRowCount(len(rows))
     for r, row in enumerate(rows):
         for c, text in enumerate(row):
             item = QTableWidgetItem(text)
             item.setToolTip(text)
             t.setItem(r, c, item)
-    t.resizeRowsToContents()
-    height = t.horizontalHeader().height() + 2 * t.frameWidth()
-    height += sum(t.rowHeight(r) for r in range(t.rowCount()))
-    if t.horizontalScrollBar().isVisible():
-        height += t.horizontalScrollBar().height()
-    t.setFixedHeight(height)
+    t.fit()

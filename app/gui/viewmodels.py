@@ -47,7 +47,7 @@ as the CPU allows)."""
 STEP_TITLES = {
     "connect": "Connect and self-check",
     "reference": "Reference fields (+/-B per axis)",
-    "sweep": "Sensitivity sweep (0.125 Hz)",
+    "sweep": "Sensitivity sweep (sine)",
     "noise": "Noise capture (coils off)",
     "azimuth": "Azimuth response (Earth's field)",
 }
@@ -374,9 +374,11 @@ def _text(value: Any) -> str:
 
 
 def _pm(value: float, sigma: float | None, digits: int) -> str:
-    if sigma is None or not math.isfinite(float(sigma)):
+    """Return 'value +/- sigma' with sigma to two significant digits (at least ``digits``)."""
+    if sigma is None or not math.isfinite(float(sigma)) or sigma <= 0:
         return f"{value:.{digits}f}"
-    return f"{value:.{digits}f} \u00b1 {sigma:.{digits}f}"
+    decimals = min(8, max(digits, 1 - math.floor(math.log10(float(sigma)))))
+    return f"{value:.{decimals}f} \u00b1 {sigma:.{decimals}f}"
 
 
 def _deg(value: Any) -> str:
