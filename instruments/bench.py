@@ -121,7 +121,7 @@ def _open(
         sc = load_scenario(scenario)
         sim = make_sim_bench(sc, speed=math.inf if speed is None else speed)
         sim.coil_limits(config.coil.max_current_a, config.coil.max_slew_a_per_s)
-    clock: Clock = sim.clock if sim is not None else WallClock()
+    clock: Clock = sim.clock if sim is not None else WallClock(config.time_scale)
 
     if config.daq.driver == "sim":
         daq: Daq = sim.daq  # type: ignore[union-attr]
@@ -133,7 +133,9 @@ def _open(
             config.daq.channels,
             grpc_address=config.daq.grpc,
             terminal=config.daq.terminal,
+            rate_hz=config.daq.rate_hz,
             ao_channels=config.daq.ao_channels,
+            clock=clock,
         )
     opened.append(daq)
 
@@ -168,7 +170,7 @@ def _open(
         from instruments.drivers.scpi import open_link
         from instruments.drivers.turntable import BenchTurntable
 
-        table = BenchTurntable(open_link(t.link or "", timeout_s=c.timeout_s))
+        table = BenchTurntable(open_link(t.link or "", timeout_s=c.timeout_s), clock=clock)
     else:
         from instruments.drivers.turntable import ManualTurntable
 

@@ -118,6 +118,13 @@ class BenchConfig:
     coil: CoilSection = field(default_factory=CoilSection)
     turntable: TurntableSection = field(default_factory=TurntableSection)
     name: str = "bench"
+    time_scale: float = 1.0  # 1 for real hardware; X for an emulated bench run at X times real time
+
+    def validate(self) -> None:
+        if not 0 < self.time_scale <= 1000:
+            raise ConfigError(
+                f"time_scale = {self.time_scale} must be in (0, 1000]; use 1 for real hardware."
+            )
 
     @property
     def simulated(self) -> bool:

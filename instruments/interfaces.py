@@ -131,8 +131,12 @@ class CoilSupply(Protocol):
         """Drain the device's error queue and return what was in it."""
         ...
 
-    def set_currents(self, currents_a: Float64Array) -> None:
-        """Set the three axis currents at once (validated against the limits before sending)."""
+    def set_currents(self, currents_a: Float64Array, *, verify: bool = True) -> None:
+        """Set the three axis currents at once (validated against the limits before sending).
+
+        ``verify``: wait for the readback to match (False while stepping a sweep, where only
+        the error queue is checked and the readback is left to the held states).
+        """
         ...
 
     def setpoints_a(self) -> Float64Array:

@@ -194,7 +194,7 @@ class Sequence:
                 field = np.zeros(3)
                 field[j] = cfg.amplitude_t * math.sin(2 * math.pi * cfg.frequency_hz * t)
                 setpoint = field / self._k
-                coil.set_currents(setpoint)
+                coil.set_currents(setpoint, verify=False)
                 self._read(rec, per_setpoint, field, (n + t / duration) / len(cfg.axes))
             rec.states.append(
                 StateRecord(label=axis, start=start, stop=self._samples(rec), setpoint_a=setpoint)

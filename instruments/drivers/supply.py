@@ -167,12 +167,19 @@ class ThreeAxisSupply:
             entries.extend(f"{ax.axis}: {entry}" for entry in ax.clear_errors())
         return entries
 
-    def set_currents(self, currents_a: Float64Array) -> None:
-        """Step the (3,) currents in amperes at once, then verify the readback if outputs are on."""
+    def set_currents(self, currents_a: Float64Array, *, verify: bool = True) -> None:
+        """Step the (3,) currents in amperes at once; with ``verify``, check the readback.
+
+        Without ``verify`` (stepping a sweep) an axis whose setpoint does not change is not
+        sent again, so a sweep along one axis costs one command and its error-queue check per
+        step; with it every axis is sent, whatever the driver last remembers.
+        """
         target = self._check_currents(currents_a)
         for ax, value in zip(self._axes, target, strict=True):
-            ax.set_current(float(value))
-        self._verify_readback()
+            if verify or round(float(value), 6) + 0.0 != ax.setpoint_a():
+                ax.set_current(float(value))
+        if verify:
+            self._verify_readback()
 
     def setpoints_a(self) -> Float64Array:
         """Return the (3,) setpoints last accepted by the device, amperes."""

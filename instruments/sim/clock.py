@@ -74,18 +74,28 @@ class SimClock:
 
 
 class WallClock:
-    """The wall clock (time.monotonic / time.sleep), for real hardware."""
+    """The wall clock (time.monotonic / time.sleep), for real hardware.
+
+    ``scale`` > 1 is for an emulated bench that runs ``scale`` times faster than real time
+    (``fluxcal bench --speed X``): the clock then counts the bench's seconds, so settling and
+    averaging times mean the same on both sides. Real hardware uses 1.
+    """
+
+    def __init__(self, scale: float = 1.0) -> None:
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale = {scale} must be a positive finite number")
+        self.scale = float(scale)
 
     def now(self) -> float:
-        """Return monotonic wall time in seconds."""
-        return time.monotonic()
+        """Return monotonic time in seconds (bench seconds when scaled)."""
+        return time.monotonic() * self.scale
 
     def sleep(self, duration_s: float) -> None:
-        """Sleep ``duration_s`` wall seconds."""
+        """Sleep ``duration_s`` seconds of this clock (duration_s / scale wall seconds)."""
         if duration_s > 0:
-            time.sleep(duration_s)
+            time.sleep(duration_s / self.scale)
 
     def sleep_until(self, t_s: float) -> None:
-        """Sleep until ``time.monotonic()`` reaches ``t_s``."""
-        while (remaining_s := t_s - time.monotonic()) > 0:
-            time.sleep(remaining_s)
+        """Sleep until ``now()`` reaches ``t_s``."""
+        while (remaining_s := t_s - self.now()) > 0:
+            time.sleep(remaining_s / self.scale)

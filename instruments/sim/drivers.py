@@ -228,8 +228,11 @@ class SimCoilSupply:
         self._check_open()
         return []
 
-    def set_currents(self, currents_a: Float64Array) -> None:
-        """Set the three axis currents (3,) A at once, after checking every limit."""
+    def set_currents(self, currents_a: Float64Array, *, verify: bool = True) -> None:
+        """Set the three axis currents (3,) A at once, after checking every limit.
+
+        The simulated supply always reaches its setpoint, so ``verify`` changes nothing.
+        """
         self._check_open()
         self._bench.set_coil_currents(self._checked(currents_a))
 

@@ -103,6 +103,23 @@ def test_set_currents_addresses_each_channel() -> None:
         np.testing.assert_array_equal(coil.setpoints_a(), [0.1, 0.0, -0.3])
 
 
+def test_stepping_without_verify_sends_only_the_axes_that_change() -> None:
+    script = [
+        ("SOUR1:CURR 0.100000", None),
+        ("SYST:ERR?", OK),
+        ("SOUR2:CURR 0.000000", None),
+        ("SYST:ERR?", OK),
+        ("SOUR3:CURR -0.300000", None),
+        ("SYST:ERR?", OK),
+        ("SOUR1:CURR 0.110000", None),
+        ("SYST:ERR?", OK),
+    ]
+    with expect_conversation(supply, script) as coil:
+        coil.set_currents(np.array([0.1, 0.0, -0.3]))
+        coil.set_currents(np.array([0.11, 0.0, -0.3]), verify=False)
+        np.testing.assert_array_equal(coil.setpoints_a(), [0.11, 0.0, -0.3])
+
+
 def test_set_current_refused_names_channel_command_and_reply() -> None:
     script = [
         ("SOUR1:CURR 0.100000", None),
