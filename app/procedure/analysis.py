@@ -180,7 +180,10 @@ def analyze_records(
             check_b.append(seen)
             check_v.append(v)
             r = sweep.analyze_sweep(
-                b_axis, v, st.label, frequency_hz=float(srec.attrs.get("frequency_hz", 0.125))
+                b_axis,
+                v,
+                st.label,
+                frequency_hz=float(srec.attrs.get("frequency_hz", procedure.sweep.frequency_hz)),
             )
             results[st.label] = r
             step = max(1, b_axis.size // PLOT_POINTS)
@@ -199,7 +202,7 @@ def analyze_records(
         if set(results) == set(AXIS_NAMES):
             sweep_sens = np.array([results[a].slope_v_per_t[i] for i, a in enumerate(AXIS_NAMES)])
         cal["sweep"] = {
-            "frequency_hz": float(srec.attrs.get("frequency_hz", 0.125)),
+            "frequency_hz": float(srec.attrs.get("frequency_hz", procedure.sweep.frequency_hz)),
             "axes": list(results),
             "sensitivity_v_per_t": [
                 float(results[a].slope_v_per_t[AXIS_NAMES.index(a)]) for a in results
@@ -238,7 +241,7 @@ def analyze_records(
             v,
             nrec.rate_hz,
             np.abs(geo.sensitivity),
-            resolution_hz=float(nrec.attrs.get("resolution_hz", 0.05)),
+            resolution_hz=float(nrec.attrs.get("resolution_hz", procedure.noise.resolution_hz)),
         )
         cal["noise"] = {
             "density_t_per_rthz_at_1hz": _list(nres.density_t_per_rthz_at_1hz),
