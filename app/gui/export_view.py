@@ -73,7 +73,7 @@ class ExportView(QWidget):
         self.save_button = QPushButton("Save export...")
         self.save_button.clicked.connect(self._save_export)
         form.addRow(self.save_button)
-        model = QLabel(MODEL_TEXT)
+        self.model_label = model = QLabel(MODEL_TEXT)
         model.setWordWrap(True)
         model.setTextFormat(Qt.TextFormat.RichText)
         model.setMaximumWidth(400)

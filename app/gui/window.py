@@ -550,7 +550,7 @@ class MainWindow(QMainWindow):
                 f"Run of {dt.datetime.now():%Y-%m-%d %H:%M}, files in {outcome.out_dir}",
             )
             cal_path = outcome.out_dir / "calibration.json"
-            if outcome.calibration_text is not None:
+            if outcome.calibration_text is not None and not self.unattended:
                 self.settings.setValue("calibration/last_path", str(cal_path))
         status_text = {
             "complete": "Calibration complete"
@@ -564,7 +564,9 @@ class MainWindow(QMainWindow):
         self._update_state()
         if outcome.status == "complete" and outcome.calibration is not None:
             self.tabs.setCurrentIndex(TABS.index("results"))
-        if outcome.status == "failed":
+        if outcome.status == "failed" and outcome.error_type == "OperatorAbort":
+            self.log("warning", f"the operator declined a prompt: {outcome.error}")
+        elif outcome.status == "failed":
             self._error(
                 "The calibration stopped",
                 outcome.error or "unknown error",
@@ -582,13 +584,16 @@ class MainWindow(QMainWindow):
             self._begin_shutdown()
 
     def _on_prompt(self, message: str) -> None:
-        self.prompt_label.setText(f"\u26a0  {message}, then press Enter.")
+        self.prompt_label.setText(
+            f"\u26a0  {message}\nPress Enter (or Done) when it is done; Abort stops the run."
+        )
         self.prompt_banner.show()
         for s in self._prompt_keys:
             s.setEnabled(True)
         self.prompt_ok.setFocus()
-        self.raise_()
-        self.activateWindow()
+        if QApplication.platformName() not in ("offscreen", "minimal"):  # no stacking there
+            self.raise_()
+            self.activateWindow()
         QApplication.alert(self)
         QApplication.beep()
 

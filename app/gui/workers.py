@@ -174,6 +174,12 @@ class BenchWorker(QObject):
         self._prompt_done.set()
 
     @property
+    def bench(self) -> Bench | None:
+        """Return the open bench, for tests and diagnostics: its methods belong to the bench
+        thread (the simulated bench alone is safe to read from another thread)."""
+        return self._bench
+
+    @property
     def running(self) -> bool:
         """True while a calibration runs."""
         return self._running.is_set()
