@@ -1119,16 +1119,40 @@ class NiDaqmxEmulator(pb_grpc.NiDAQmxServicer):
         if task.dead:
             raise _Fault(SAMPLES_NO_LONGER_AVAILABLE, detail, samps_read=0)
         if task.relative_to == _REL_MOST_RECENT:
-            # The newest samples taken by now, but never older than the oldest one buffered: on a
-            # free-running clock the newest are the ones the bench produces next.
+            return self._read_most_recent(task, n, timeout_s, detail)
+        if task.relative_to == _REL_FIRST:
+            start = task.offset
+        else:
+            start = task.read_pos + task.offset
+        return self._read_from(task, start, n, timeout_s, detail)
+
+    _MOST_RECENT_ATTEMPTS = 5
+
+    def _read_most_recent(self, task: _Task, n: int, timeout_s: float, detail: str) -> Float64Array:
+        """Read the newest samples taken by now, never older than the oldest one buffered.
+
+        On a free-running clock the newest are the ones the bench produces next. The newest
+        samples cannot have been overwritten, so when the bench moves on while they are being
+        fetched (a loaded machine), the read starts again from the new newest ones.
+        """
+        for attempt in range(self._MOST_RECENT_ATTEMPTS):
             start = max(self._taken(task) + task.offset, task.pending_first)
             if start > task.acquired:
                 self._skip_to(task, start, timeout_s, detail)
                 start = max(start, task.acquired)
-        elif task.relative_to == _REL_FIRST:
-            start = task.offset
-        else:
-            start = task.read_pos + task.offset
+            try:
+                return self._read_from(task, start, n, timeout_s, detail)
+            except _Fault as fault:
+                if fault.code != SAMPLES_NO_LONGER_AVAILABLE or task.dead:
+                    raise
+                if attempt == self._MOST_RECENT_ATTEMPTS - 1:
+                    raise
+        raise AssertionError("unreachable")
+
+    def _read_from(
+        self, task: _Task, start: int, n: int, timeout_s: float, detail: str
+    ) -> Float64Array:
+        """Return samples start .. start + n of the acquisition (they must still exist)."""
         if start < 0:
             raise _Fault(NEGATIVE_READ_SAMPLE_NUMBER, detail, samps_read=0)
         if start < task.pending_first:

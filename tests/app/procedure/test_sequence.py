@@ -146,11 +146,11 @@ def test_instrument_fault_mid_sweep_still_switches_the_coils_off(tmp_path):
     original = coil.set_currents
     calls = {"n": 0}
 
-    def flaky(currents_a):
+    def flaky(currents_a, *, verify=True):
         calls["n"] += 1
         if calls["n"] == 50:
             raise LinkError("coil supply axis x: link dropped (test)")
-        return original(currents_a)
+        return original(currents_a, verify=verify)
 
     coil.set_currents = flaky  # type: ignore[method-assign]
     result = run(r, tmp_path, procedure=SHORT.with_steps(["sweep"]))
