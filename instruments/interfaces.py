@@ -18,8 +18,10 @@ Terminal = Literal["differential", "rse", "nrse", "pseudodifferential"]
 Site = Literal["coil", "earth"]
 """Where the sensor sits: inside the Helmholtz coil (in the shield) or on the rotation stage in
 the Earth's field."""
-Mount = Literal["upright", "flipped-x"]
-"""How the sensor is mounted: as delivered, or turned 180 deg about the lab x axis (a re-mount)."""
+Mount = Literal["upright", "flipped-x", "side-x"]
+"""How the sensor is mounted: as delivered, turned 180 deg about the lab x axis ("flipped-x"), or
+turned +90 deg (right-hand) about the lab x axis ("side-x", the sensor's y axis then points up);
+the last two are re-mounts a person makes."""
 
 
 @runtime_checkable

@@ -13,7 +13,8 @@ The chain, evaluated at every sample time ``t`` of the continuous acquisition:
    since the bench's clock started; column ``j`` of ``C`` is ``constant_j`` times coil axis
    ``j``); at site ``"earth"`` ``B = earth_field_t`` (outside the coil and its shield).
 3. Sensor frame: the sensor turned by ``R = Rz(angle) @ R_mount`` (``R_mount`` = identity for
-   ``"upright"``, ``diag(1, -1, -1)`` = 180 deg about lab x for ``"flipped-x"``) sees ``R^T B``.
+   ``"upright"``, ``diag(1, -1, -1)`` = 180 deg about lab x for ``"flipped-x"``, ``Rx(+90 deg)``
+   for ``"side-x"``) sees ``R^T B``.
 4. Sensor: field-equivalent ``u_i = n_i . (R^T B) + noise_i`` (tesla; noise white + 1/f, see
    ``instruments.sim.noise``), then the smooth saturation ``sat(u)`` (``saturate_t``), then
    ``V_i = S_i sat(u_i) + o_i``: inside the linear range this is ``V = M R^T B + o + S n``.
@@ -74,7 +75,7 @@ LINK_FAULTS = ("coil-link-drop", "coil-garbage", "coil-error", "coil-slow")
 FAULTS = BENCH_FAULTS + LINK_FAULTS
 
 _SITES = ("coil", "earth")
-_MOUNTS = ("upright", "flipped-x")
+_MOUNTS = ("upright", "flipped-x", "side-x")
 _EPS = 1e-9
 
 
@@ -128,11 +129,20 @@ def choose_range_v(expected_max_v: float) -> float:
 
 
 def rotation(angle_deg: float, mount: Mount) -> Float64Array:
-    """Return R (3, 3) = Rz(angle_deg) @ R_mount: the sensor's orientation in the lab frame."""
+    """Return R (3, 3) = Rz(angle_deg) @ R_mount: the sensor's orientation in the lab frame.
+
+    R_mount is the identity ("upright"), 180 deg about lab x ("flipped-x") or +90 deg about lab x
+    ("side-x": the sensor's y axis along lab +z, its z axis along lab -y).
+    """
     a = math.radians(angle_deg)
     c, s = math.cos(a), math.sin(a)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    r_mount = np.diag([1.0, -1.0, -1.0]) if mount == "flipped-x" else np.eye(3)
+    if mount == "flipped-x":
+        r_mount = np.diag([1.0, -1.0, -1.0])
+    elif mount == "side-x":
+        r_mount = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    else:
+        r_mount = np.eye(3)
     return rz @ r_mount
 
 

@@ -421,7 +421,7 @@ def test_orientation_in_the_earth_field_follows_m_rt_b() -> None:
     bench.start_acquisition()
     n = 300
     tol = _mean_tolerance_v(sc, n)
-    for mount in ("upright", "flipped-x"):
+    for mount in ("upright", "flipped-x", "side-x"):
         for angle_deg in range(0, 360, 30):
             bench.set_orientation(float(angle_deg), site="earth", mount=mount)
             assert bench.orientation() == (float(angle_deg), "earth", mount)
@@ -436,6 +436,11 @@ def test_orientation_in_the_earth_field_follows_m_rt_b() -> None:
         rotation(90.0, "upright").T @ [25e-6, 0, 0], [0, -25e-6, 0], atol=1e-20
     )
     np.testing.assert_allclose(rotation(0.0, "flipped-x"), np.diag([1.0, -1.0, -1.0]))
+    # side-x is +90 deg about lab x: the sensor's y axis points up, so lab z reads on its +y.
+    side = rotation(0.0, "side-x")
+    np.testing.assert_allclose(side, [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=0)
+    np.testing.assert_allclose(side.T @ [0, 0, 1.0], [0, 1.0, 0], atol=0)
+    np.testing.assert_allclose(side @ side, rotation(0.0, "flipped-x"), atol=1e-15)
 
 
 def test_site_coil_ignores_the_earth_field_and_site_earth_ignores_the_coil() -> None:
