@@ -57,6 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="reference,sweep,noise,azimuth",
         help="comma-separated subset of the steps to run (connect always runs)",
     )
+    p.add_argument(
+        "--method",
+        choices=("auto", "paper", "reversal", "lsq", "coil-separation", "scalar", "ellipsoid"),
+        default=None,
+        help="the solver of A (and the steps it needs); default: the procedure's, auto",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--quiet", action="store_true", help="print only the summary")
 
@@ -143,6 +149,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         procedure=args.procedure,
         steps=args.steps,
+        method=args.method,
         out=Path(args.out),
         speed=args.speed,
         quiet=args.quiet,

@@ -119,6 +119,7 @@ def calibrate(
     steps: str | None,
     out: Path,
     speed: float | None,
+    method: str | None = None,
     quiet: bool = False,
 ) -> int:
     """Run the calibration on a bench and write calibration.json, session.h5, the report and
@@ -126,6 +127,8 @@ def calibrate(
     proc = load_procedure(procedure)
     if steps:
         proc = proc.with_steps([s.strip() for s in steps.split(",") if s.strip()])
+    if method:
+        proc = proc.with_method(method)
     config = resolve_bench(bench)
     out.mkdir(parents=True, exist_ok=True)
     abort = threading.Event()

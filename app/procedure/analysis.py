@@ -86,37 +86,26 @@ def analyze_records(
     g = procedure.gates
 
     ref = records.get("reference")
-    if ref is None:
-        raise CalibrationError(
-            "no reference step was recorded, so there is no transfer matrix; run the reference "
-            "step (--steps reference,...)."
-        )
-    fields, means, sems = ref.state_means()
     zero = records.get("connect")
     zero_v = zero.state_means()[1][:, 0] if zero is not None and zero.states else None
-    labels = [s.label for s in ref.states]
-    sigma = _state_sigma(sems)
-    solver = procedure.reference.solver
-    is_axes = _is_plus_minus_axes(labels)
-    if solver == "auto":
-        solver = "reversal" if is_axes else "lsq"
-    if solver == "reversal":
-        if not is_axes:
-            raise CalibrationError(
-                "the reversal solver needs exactly the +/-x, +/-y, +/-z states; "
-                'use solver = "lsq" for other direction sets.'
-            )
-        ip = [labels.index(f"+{a}") for a in AXIS_NAMES]
-        im = [labels.index(f"-{a}") for a in AXIS_NAMES]
-        sig = None if sigma is None else np.concatenate([sigma[:, ip], sigma[:, im]], axis=1)
-        tr = solvers.reversal(fields[:, ip], means[:, ip], fields[:, im], means[:, im], sigma_v=sig)
+    method = procedure.method
+    refsol = _reference_solution(ref, procedure) if ref is not None and ref.states else None
+    if method in ("auto", "reversal", "lsq", "paper") and refsol is None:
+        raise CalibrationError(
+            "no reference step was recorded, so there is no transfer matrix; run the reference "
+            "step (--steps reference,...) or choose a method whose steps ran."
+        )
+    if method in ("auto", "reversal", "lsq"):
+        assert refsol is not None
+        primary = refsol.primary
+    elif method == "paper":
+        assert refsol is not None
+        primary = _paper_primary(refsol, zero_v)
     else:
-        tr = solvers.least_squares(fields, means, sigma_v=sigma)
-    cal["method"] = tr.method
-    a = np.asarray(tr.transfer_matrix_t_per_v)
-    o = np.asarray(tr.offset_v)
-    m = np.asarray(tr.sensitivity_matrix_v_per_t)
-    geo = geometry.axis_geometry(m, tr.parameter_covariance)
+        primary = _other_primary(method, records, procedure, cal)
+    cal["method"] = primary.method
+    a, o, m = primary.a, primary.o, primary.m
+    geo = geometry.axis_geometry(m, primary.covariance)
     cal["transfer_matrix_t_per_v"] = _list(a)
     cal["offset_v"] = _list(o)
     cal["sensitivity_v_per_t"] = _list(geo.sensitivity)
@@ -127,37 +116,42 @@ def analyze_records(
         unc["sensitivity_v_per_t"] = _list(geo.sensitivity_sigma)
         unc["axis_angles_deg"] = _angles_dict(geo.inter_axis_angles_sigma_deg)
         unc["direction_deg"] = _list(geo.direction_angles_sigma_deg)
-        unc["transfer_matrix_t_per_v"] = _list(tr.transfer_sigma_t_per_v)
-        unc["offset_v"] = _list(tr.offset_sigma_v)
-        unc["source"] = tr.noise_source
+        if primary.transfer_sigma is not None:
+            unc["transfer_matrix_t_per_v"] = _list(primary.transfer_sigma)
+        if primary.offset_sigma is not None:
+            unc["offset_v"] = _list(primary.offset_sigma)
+        unc["source"] = primary.noise_source
     cal["uncertainty"] = unc
-    cal["condition_number"] = float(tr.condition_number)
+    cal["condition_number"] = float(primary.condition_number)
+    cal.update(primary.extra)
 
     # the paper's three-field method on the same data (+x, +y, +z; offsets from zero field)
-    plus = [labels.index(f"+{a}") for a in AXIS_NAMES] if is_axes else None
-    if plus is not None:
-        b_ref = np.array([fields[j, plus[j]] for j in range(3)])
-        paper = solvers.paper_three_field(b_ref, means[:, plus], offset_v=zero_v)
-        paper_geo = geometry.axis_geometry(paper.sensitivity_matrix_v_per_t)
+    if refsol is not None and refsol.is_axes:
+        paper = _paper_primary(refsol, zero_v)
+        paper_geo = geometry.axis_geometry(paper.m)
         cal["paper_method"] = {
-            "transfer_matrix_t_per_v": _list(paper.transfer_matrix_t_per_v),
-            "offset_v": _list(paper.offset_v),
+            "transfer_matrix_t_per_v": _list(paper.a),
+            "offset_v": _list(paper.o),
             "axis_angles_deg": _angles_dict(paper_geo.inter_axis_angles_deg),
         }
 
-    residual = means - (m @ fields + o[:, None])
-    figures.reference = ReferencePoints(labels, fields, means, residual)
     gates.append(
         _gate(
             "condition number",
-            tr.condition_number <= g.max_condition_number,
-            tr.condition_number,
+            primary.condition_number <= g.max_condition_number,
+            primary.condition_number,
             g.max_condition_number,
-            f"cond(M) = {tr.condition_number:.3g} (limit {g.max_condition_number:g}); a large "
-            "value means a weak or dead axis or nearly parallel axes",
+            f"cond(M) = {primary.condition_number:.3g} (limit {g.max_condition_number:g}); a "
+            "large value means a weak or dead axis or nearly parallel axes",
         )
     )
-    gates.append(_residual_gate(ref, fields, means, sigma, g.max_residual_ratio))
+    if refsol is not None:
+        fields, means, sigma = refsol.fields, refsol.means, refsol.sigma
+        residual = means - (m @ fields + o[:, None])
+        figures.reference = ReferencePoints(refsol.labels, fields, means, residual)
+        gates.append(
+            _residual_gate(refsol.record, refsol.counts, fields, means, sigma, g.max_residual_ratio)
+        )
     gates.append(_readback_gate(records, g.max_readback_error_a))
     gates.append(_saturation_gate(records, g.saturation_margin))
 
@@ -409,6 +403,123 @@ def estimate_tau_s(b: np.ndarray, v: np.ndarray, rate_hz: float) -> float:
     return best
 
 
+@dataclass
+class Primary:
+    """The transfer matrix a method gives, with what the rest of the analysis needs."""
+
+    method: str
+    a: np.ndarray  # (3, 3) T/V
+    o: np.ndarray  # (3,) V
+    m: np.ndarray  # (3, 3) V/T, A^-1
+    covariance: np.ndarray | None  # (12, 12) of [M | o] row-major
+    condition_number: float
+    transfer_sigma: np.ndarray | None = None
+    offset_sigma: np.ndarray | None = None
+    noise_source: str = "none"
+    extra: dict[str, Any] = field(default_factory=dict)  # more calibration.json sections
+
+
+def _from_transfer(tr: solvers.TransferResult) -> Primary:
+    return Primary(
+        tr.method,
+        np.asarray(tr.transfer_matrix_t_per_v),
+        np.asarray(tr.offset_v),
+        np.asarray(tr.sensitivity_matrix_v_per_t),
+        None if tr.parameter_covariance is None else np.asarray(tr.parameter_covariance),
+        float(tr.condition_number),
+        None if tr.transfer_sigma_t_per_v is None else np.asarray(tr.transfer_sigma_t_per_v),
+        None if tr.offset_sigma_v is None else np.asarray(tr.offset_sigma_v),
+        tr.noise_source,
+    )
+
+
+@dataclass
+class ReferenceSolution:
+    """The reference step's states (drift removed) and the reversal or lsq solution."""
+
+    record: StepRecord
+    labels: list[str]
+    fields: np.ndarray  # (3, K) applied, zero-field states left out
+    means: np.ndarray  # (3, K)
+    sigma: np.ndarray | None  # (3, K)
+    counts: np.ndarray  # (K,) samples averaged per state
+    is_axes: bool
+    primary: Primary
+    zero_level_v: np.ndarray | None  # (3,) mean of the interleaved zero-field states
+
+
+def _mid_times(rec: StepRecord) -> np.ndarray:
+    return np.array([rec.t_s[(s.start + s.stop - 1) // 2] for s in rec.states])
+
+
+def _reference_solution(ref: StepRecord, procedure: Procedure) -> ReferenceSolution:
+    """Solve the reference step with reversal or least squares, drift removed if measured.
+
+    Interleaved zero-field states give the zero level (offset plus ambient) over time; it is
+    interpolated to each state's mid-time and subtracted, so a drifting ambient field or
+    offset does not leak into M. The offset is then the mean zero level.
+    """
+    fields, means, sems = ref.state_means()
+    labels = [s.label for s in ref.states]
+    zeros = [k for k, lab in enumerate(labels) if lab.startswith("zero")]
+    keep = [k for k in range(len(labels)) if k not in zeros]
+    zero_level = None
+    if len(zeros) >= 2:
+        t = _mid_times(ref)
+        level = np.stack([np.interp(t[keep], t[zeros], means[i, zeros]) for i in range(3)])
+        zero_level = means[:, zeros].mean(axis=1)
+        means = means.copy()
+        means[:, keep] = means[:, keep] - level + zero_level[:, None]
+        # the level interpolated halfway between two zero states carries sigma / sqrt(2) of
+        # their noise, so each corrected mean has sqrt(1 + 1/2) of its own
+        sems = sems * math.sqrt(1.5)
+    fields, means, sems = fields[:, keep], means[:, keep], sems[:, keep]
+    counts = np.array([ref.states[k].stop - ref.states[k].start for k in keep], dtype=np.float64)
+    labels = [labels[k] for k in keep]
+    sigma = _state_sigma(sems)
+    solver = procedure.reference.solver if procedure.method == "auto" else procedure.method
+    is_axes = _is_plus_minus_axes(labels)
+    if solver in ("auto", "paper", "coil-separation", "scalar", "ellipsoid"):
+        solver = "reversal" if is_axes else "lsq"
+    if solver == "reversal":
+        if not is_axes:
+            raise CalibrationError(
+                "the reversal solver needs exactly the +/-x, +/-y, +/-z states; "
+                'use solver = "lsq" for other direction sets.'
+            )
+        ip = [labels.index(f"+{a}") for a in AXIS_NAMES]
+        im = [labels.index(f"-{a}") for a in AXIS_NAMES]
+        sig = None if sigma is None else np.concatenate([sigma[:, ip], sigma[:, im]], axis=1)
+        tr = solvers.reversal(fields[:, ip], means[:, ip], fields[:, im], means[:, im], sigma_v=sig)
+    else:
+        tr = solvers.least_squares(fields, means, sigma_v=sigma)
+    return ReferenceSolution(
+        ref, labels, fields, means, sigma, counts, is_axes, _from_transfer(tr), zero_level
+    )
+
+
+def _paper_primary(refsol: ReferenceSolution, zero_v: np.ndarray | None) -> Primary:
+    """The paper's three-field method (eq. 2-4) on the +x, +y, +z states."""
+    if not refsol.is_axes:
+        raise CalibrationError(
+            'the paper\'s method needs the +x, +y, +z reference states; use directions = "axes".'
+        )
+    plus = [refsol.labels.index(f"+{a}") for a in AXIS_NAMES]
+    b_ref = np.array([refsol.fields[j, plus[j]] for j in range(3)])
+    offset = refsol.zero_level_v if refsol.zero_level_v is not None else zero_v
+    sig = None if refsol.sigma is None else refsol.sigma[:, plus]
+    return _from_transfer(
+        solvers.paper_three_field(b_ref, refsol.means[:, plus], offset_v=offset, sigma_v=sig)
+    )
+
+
+def _other_primary(
+    method: str, records: dict[str, StepRecord], procedure: Procedure, cal: dict[str, Any]
+) -> Primary:
+    """Coil separation, scalar or ellipsoid calibration."""
+    raise CalibrationError(f"method {method!r} is not available yet")
+
+
 def _row(quantity: str, before: str, after: str) -> dict[str, str]:
     return {"quantity": quantity, "before": before, "after": after}
 
@@ -428,7 +539,7 @@ def _state_sigma(sems: np.ndarray) -> np.ndarray | None:
     return sems
 
 
-def quantization_floor_v(rec: StepRecord, sems: np.ndarray) -> np.ndarray:
+def quantization_floor_v(rec: StepRecord, sems: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Return (3,) the bias a quantizer can leave in a state mean despite the averaging.
 
     With per-sample noise sigma on a quantizer of step q, the mean's error is periodic in the
@@ -436,8 +547,7 @@ def quantization_floor_v(rec: StepRecord, sems: np.ndarray) -> np.ndarray:
     not shrink with more samples. q is read off the data (the step between output levels).
     """
     q = sweep.output_quantum_v(rec.raw_v)
-    n = np.array([max(s.stop - s.start, 1) for s in rec.states], dtype=np.float64)
-    sigma = np.median(sems * np.sqrt(n)[None, :], axis=1)
+    sigma = np.median(sems * np.sqrt(counts)[None, :], axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         floor = q / math.pi * np.exp(-2 * math.pi**2 * sigma**2 / q**2)
     return np.where(q > 0, floor, 0.0)
@@ -445,6 +555,7 @@ def quantization_floor_v(rec: StepRecord, sems: np.ndarray) -> np.ndarray:
 
 def _residual_gate(
     rec: StepRecord,
+    counts: np.ndarray,
     fields: np.ndarray,
     means: np.ndarray,
     sigma: np.ndarray | None,
@@ -463,7 +574,8 @@ def _residual_gate(
             limit,
             f"residual rms {np.max(res) * 1e6:.2f} uV; no noise estimate to compare",
         )
-    noise_v = np.sqrt(np.mean(sigma**2, axis=1) + quantization_floor_v(rec, sigma) ** 2)
+    floor = quantization_floor_v(rec, sigma, counts)
+    noise_v = np.sqrt(np.mean(sigma**2, axis=1) + floor**2)
     # the rms residual of an N-state fit with 4 parameters is sqrt((N-4)/N) of the noise
     dof_scale = math.sqrt((fields.shape[1] - 4) / fields.shape[1])
     ratio = float(np.max(res / (noise_v * dof_scale)))

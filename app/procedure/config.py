@@ -8,13 +8,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from instruments.errors import ConfigError
+from instruments.interfaces import Mount
 from instruments.tomlconfig import build, read_toml, to_plain
 
-STEPS = ("connect", "reference", "sweep", "noise", "azimuth")
+STEPS = ("connect", "reference", "orientations", "sweep", "noise", "rotations", "azimuth")
 Direction = tuple[float, float, float]
+Method = Literal["auto", "paper", "reversal", "lsq", "coil-separation", "scalar", "ellipsoid"]
+METHODS: tuple[str, ...] = get_args(Method)
+MOUNTS: tuple[str, ...] = get_args(Mount)
+# the steps each method needs (connect always runs)
+METHOD_STEPS = {
+    "auto": ("reference",),
+    "paper": ("reference",),
+    "reversal": ("reference",),
+    "lsq": ("reference",),
+    "coil-separation": ("orientations",),
+    "scalar": ("rotations",),
+    "ellipsoid": ("rotations",),
+}
 
 
 @dataclass(frozen=True)
@@ -35,6 +49,7 @@ class ReferenceStep:
     settle_s: float = 1.0  # discarded after each change of field
     average_s: float = 1.0  # averaged per state
     solver: Literal["auto", "reversal", "lsq"] = "auto"  # auto: reversal for +/-axes, else lsq
+    interleave_zero: bool = False  # a zero-field state between the states, to remove drift
 
     def validate(self) -> None:
         _positive("field_t", self.field_t)
@@ -45,6 +60,82 @@ class ReferenceStep:
         for d in self.extra_directions:
             if sum(x * x for x in d) < 1e-12:
                 raise ConfigError("extra_directions holds a zero vector; give unit directions.")
+
+
+@dataclass(frozen=True)
+class OrientationsStep:
+    """+/-B on each coil axis with the sensor in several orientations (coil-error separation).
+
+    Field, settle and averaging times are those of [reference]. A mount change is a re-mount
+    that the operator is asked for when the stage cannot do it.
+    """
+
+    enabled: bool = False
+    orientations: tuple[tuple[float, str], ...] = (
+        (0.0, "upright"),
+        (90.0, "upright"),
+        (180.0, "upright"),
+        (270.0, "upright"),
+        (0.0, "flipped-x"),
+        (0.0, "side-x"),
+    )
+
+    def validate(self) -> None:
+        if len(self.orientations) < 2:
+            raise ConfigError("orientations needs at least two [angle_deg, mount] entries.")
+        for angle, mount in self.orientations:
+            if mount not in MOUNTS:
+                raise ConfigError(f"mount {mount!r}; the mounts are {', '.join(MOUNTS)}.")
+            if not -360 <= angle <= 360:
+                raise ConfigError(f"angle {angle} deg must be within +/-360.")
+
+
+@dataclass(frozen=True)
+class RotationsStep:
+    """Turn the sensor in the Earth's field through many directions (scalar, ellipsoid)."""
+
+    enabled: bool = False
+    step_deg: float = 30.0
+    mounts: tuple[str, ...] = ("upright", "flipped-x", "side-x")
+    settle_s: float = 0.5
+    average_s: float = 1.0
+    total_field_t: float = 0.0  # |B| at the stage from a reference magnetometer; 0: unknown
+
+    def validate(self) -> None:
+        _positive("step_deg", self.step_deg)
+        if 360 / self.step_deg < 4:
+            raise ConfigError("rotations needs at least 4 angles per mount; lower step_deg.")
+        for mount in self.mounts:
+            if mount not in MOUNTS:
+                raise ConfigError(f"mount {mount!r}; the mounts are {', '.join(MOUNTS)}.")
+        _positive("average_s", self.average_s)
+        _non_negative("settle_s", self.settle_s)
+        _non_negative("total_field_t", self.total_field_t)
+        if self.total_field_t > 1e-3:
+            raise ConfigError(f"total_field_t = {self.total_field_t} T is above 1 mT; use tesla.")
+
+    def angles_deg(self) -> list[float]:
+        """Return the stage angles of one turn, degrees."""
+        return [i * self.step_deg for i in range(round(360 / self.step_deg))]
+
+
+@dataclass(frozen=True)
+class Systematics:
+    """The systematic uncertainties the operator declares (coil certificate, stage)."""
+
+    coil_constant_rel: float = 0.0  # 1-sigma relative error of each coil constant
+    coil_axis_deg: float = 0.0  # 1-sigma error of each coil axis direction
+    ambient_drift_t_per_s: float = 0.0  # residual field drift inside the shield
+    stage_angle_deg: float = 0.0  # 1-sigma error of a stage angle
+
+    def validate(self) -> None:
+        for name in (
+            "coil_constant_rel",
+            "coil_axis_deg",
+            "ambient_drift_t_per_s",
+            "stage_angle_deg",
+        ):
+            _non_negative(name, getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -145,15 +236,25 @@ class Procedure:
 
     sensor_id: str = "fluxgate"
     datasheet_sensitivity_v_per_t: float = 3000.0  # only to choose the DAQ input range
+    method: Method = "auto"  # which solver gives A; see METHOD_STEPS for the steps each needs
     connect: ConnectStep = field(default_factory=ConnectStep)
     reference: ReferenceStep = field(default_factory=ReferenceStep)
+    orientations: OrientationsStep = field(default_factory=OrientationsStep)
     sweep: SweepStep = field(default_factory=SweepStep)
     noise: NoiseStep = field(default_factory=NoiseStep)
+    rotations: RotationsStep = field(default_factory=RotationsStep)
     azimuth: AzimuthStep = field(default_factory=AzimuthStep)
     gates: Gates = field(default_factory=Gates)
+    systematics: Systematics = field(default_factory=Systematics)
 
     def validate(self) -> None:
         _positive("datasheet_sensitivity_v_per_t", self.datasheet_sensitivity_v_per_t)
+        for step in METHOD_STEPS[self.method]:
+            if not getattr(self, step).enabled:
+                raise ConfigError(
+                    f"method {self.method!r} needs the {step} step; enable [{step}] or "
+                    "choose another method."
+                )
         if len(self.sensor_id) > 200:
             raise ConfigError("sensor_id is longer than 200 characters.")
 
@@ -169,6 +270,13 @@ class Procedure:
         keep = {*steps, "connect"}
         changes = {s: replace(getattr(self, s), enabled=s in keep) for s in STEPS}
         return replace(self, **changes)
+
+    def with_method(self, method: str) -> Procedure:
+        """Return a copy that uses ``method`` and runs the steps it needs (others unchanged)."""
+        if method not in METHODS:
+            raise ConfigError(f"unknown method {method!r}; the methods are {', '.join(METHODS)}.")
+        changes = {s: replace(getattr(self, s), enabled=True) for s in METHOD_STEPS[method]}
+        return replace(self, method=method, **changes)  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, object]:
         """Return the procedure as plain data."""

@@ -54,14 +54,20 @@ class RunResult:
     analysis: Analysis | None = None
 
 
-def reference_directions(procedure: Procedure) -> list[tuple[str, np.ndarray]]:
-    """Return (label, unit vector) of every reference state, in the order they are applied."""
+def axis_directions() -> list[tuple[str, np.ndarray]]:
+    """Return (label, unit vector) of +x, -x, +y, -y, +z, -z."""
     out: list[tuple[str, np.ndarray]] = []
     for name, j in AXES.items():
         for sign, s in (("+", 1.0), ("-", -1.0)):
             d = np.zeros(3)
             d[j] = s
             out.append((f"{sign}{name}", d))
+    return out
+
+
+def reference_directions(procedure: Procedure) -> list[tuple[str, np.ndarray]]:
+    """Return (label, unit vector) of every reference state, in the order they are applied."""
+    out = axis_directions()
     if procedure.reference.directions == "axes+diagonals":
         for sx in (1, -1):
             for sy in (1, -1):
@@ -162,8 +168,64 @@ class Sequence:
         rec.attrs["field_t"] = cfg.field_t
         rec.attrs["solver"] = cfg.solver
         for k, (label, d) in enumerate(dirs):
+            if cfg.interleave_zero:
+                self._hold(rec, f"zero{k}", np.zeros(3), cfg.average_s, cfg.settle_s, k / len(dirs))
             self._hold(rec, label, cfg.field_t * d, cfg.average_s, cfg.settle_s, k / len(dirs))
+        if cfg.interleave_zero:
+            self._hold(rec, f"zero{len(dirs)}", np.zeros(3), cfg.average_s, cfg.settle_s, 1.0)
         self.bench.coil.ramp_to(np.zeros(3))
+        self._end(rec)
+
+    def _step_orientations(self) -> None:
+        cfg, ref = self.procedure.orientations, self.procedure.reference
+        coil, table = self.bench.coil, self.bench.turntable
+        rec = self._begin("orientations")
+        rec.attrs["field_t"] = ref.field_t
+        axes = axis_directions()
+        n = len(cfg.orientations) * len(axes)
+        for i, (angle, mount) in enumerate(cfg.orientations):
+            coil.ramp_to(np.zeros(3))
+            table.set_orientation(angle, site="coil", mount=mount)  # type: ignore[arg-type]
+            for j, (label, d) in enumerate(axes):
+                k = i * len(axes) + j
+                self._hold(
+                    rec,
+                    f"{label}@{angle:g}/{mount}",
+                    ref.field_t * d,
+                    ref.average_s,
+                    ref.settle_s,
+                    k / n,
+                    angle,
+                )
+                rec.states[-1].mount = mount
+        coil.ramp_to(np.zeros(3))
+        table.set_orientation(0.0, site="coil", mount="upright")
+        self._end(rec)
+
+    def _step_rotations(self) -> None:
+        cfg = self.procedure.rotations
+        coil, table = self.bench.coil, self.bench.turntable
+        coil.ramp_to(np.zeros(3))
+        coil.set_output(False)
+        rec = self._begin("rotations")
+        rec.attrs["total_field_t"] = cfg.total_field_t
+        angles = cfg.angles_deg()
+        n = len(angles) * len(cfg.mounts)
+        for i, mount in enumerate(cfg.mounts):
+            for j, angle in enumerate(angles):
+                table.set_orientation(angle, site="earth", mount=mount)  # type: ignore[arg-type]
+                self._hold(
+                    rec,
+                    f"{angle:g}/{mount}",
+                    None,
+                    cfg.average_s,
+                    cfg.settle_s,
+                    (i * len(angles) + j) / n,
+                    angle,
+                )
+                rec.states[-1].site = "earth"
+                rec.states[-1].mount = mount
+        table.set_orientation(0.0, site="earth", mount="upright")
         self._end(rec)
 
     def _step_sweep(self) -> None:
@@ -354,8 +416,13 @@ class Sequence:
 
     def _planned_state_s(self, step: str) -> float:
         """Fraction of a step that one held state takes (for progress)."""
+        p = self.procedure
         if step == "reference":
-            return 1.0 / len(reference_directions(self.procedure))
+            return 1.0 / (len(reference_directions(p)) * (2 if p.reference.interleave_zero else 1))
+        if step == "orientations":
+            return 1.0 / (6 * len(p.orientations.orientations))
+        if step == "rotations":
+            return 1.0 / (len(p.rotations.angles_deg()) * len(p.rotations.mounts))
         if step == "azimuth":
             return 1.0 / len(self.procedure.azimuth.angles_deg())
         return 1.0
@@ -365,8 +432,14 @@ class Sequence:
         if step == "connect":
             return p.connect.zero_field_s + 0.2
         if step == "reference":
-            n = len(reference_directions(p))
+            n = len(reference_directions(p)) * (2 if p.reference.interleave_zero else 1)
             return n * (p.reference.settle_s + p.reference.average_s + 0.5)
+        if step == "orientations":
+            n = 6 * len(p.orientations.orientations)
+            return n * (p.reference.settle_s + p.reference.average_s + 0.5)
+        if step == "rotations":
+            n = len(p.rotations.angles_deg()) * len(p.rotations.mounts)
+            return n * (p.rotations.settle_s + p.rotations.average_s)
         if step == "sweep":
             return len(p.sweep.axes) * (p.sweep.periods / p.sweep.frequency_hz + p.sweep.settle_s)
         if step == "noise":

@@ -208,3 +208,53 @@ def test_every_sample_is_in_the_session(tmp_path):
         # contiguous: one sample period apart, nothing dropped between blocks
         np.testing.assert_allclose(np.diff(got.t_s), 1 / rec.rate_hz, rtol=1e-9)
         assert [s.label for s in got.states] == [s.label for s in rec.states]
+
+
+DRIFTING = """
+seed = 3
+[daq]
+bits = 24
+input_noise_v = 1e-6
+[environment]
+ambient_t = [30e-9, -20e-9, 10e-9]
+ambient_drift_t_per_s = [10e-9, -10e-9, 5e-9]
+"""
+
+
+def _angle_error_arcsec(r: SimRig, cal: dict) -> np.ndarray:
+    truth = axis_geometry(r.truth.matrix_v_per_t).inter_axis_angles_deg
+    return (np.array(list(cal["axis_angles_deg"].values())) - truth) * 3600
+
+
+def _sigma_arcsec(cal: dict) -> np.ndarray:
+    return np.array(list(cal["uncertainty"]["axis_angles_deg"].values())) * 3600
+
+
+def test_interleaved_zero_fields_remove_a_drifting_ambient(tmp_path):
+    from dataclasses import replace
+
+    plain = SHORT.with_steps(["reference"])
+    inter = replace(plain, reference=replace(plain.reference, interleave_zero=True))
+    r1, r2 = rig(DRIFTING), rig(DRIFTING)
+    e_plain = np.abs(_angle_error_arcsec(r1, run(r1, tmp_path, procedure=plain).calibration))
+    cal_inter = run(r2, tmp_path, procedure=inter).calibration
+    e_inter = np.abs(_angle_error_arcsec(r2, cal_inter))
+    # +B and -B of an axis are ~1.7 s apart: 10 nT/s of drift moves a column of M by
+    # ~17 nT / (2 x 50 uT) ~ 1.7e-4 rad ~ 35 arcsec; the interpolated zero level removes a
+    # linear drift exactly, leaving the noise: within 5 of the reported sigmas (24-bit DAQ,
+    # so no quantization bias to add)
+    assert e_plain.max() > 10
+    assert np.all(e_inter < 5 * _sigma_arcsec(cal_inter))
+
+
+def test_each_reference_method_is_reported_by_name(tmp_path):
+    from dataclasses import replace
+
+    for method, directions in (("paper", "axes"), ("reversal", "axes"), ("lsq", "axes+diagonals")):
+        p = SHORT.with_steps(["reference"]).with_method(method)
+        p = replace(p, reference=replace(p.reference, directions=directions))
+        r = rig(OTHER_SENSOR)
+        cal = run(r, tmp_path, procedure=p).calibration
+        assert cal["method"] == method
+        # a 24-bit DAQ: noise-limited, so within 5 of the sigmas the method reports
+        assert np.all(np.abs(_angle_error_arcsec(r, cal)) < 5 * _sigma_arcsec(cal)), method
