@@ -22,21 +22,11 @@ from app.procedure.config import Procedure, load_procedure
 from app.procedure.events import Event, Log, Progress, StepFinished, StepStarted
 from app.procedure.sequence import Sequence
 from app.procedure.session import SessionWriter, read_session
+from app.version import software_version
 from instruments.bench import open_bench, resolve_bench
 from instruments.errors import ConfigError, OperatorAbort
 
-SOFTWARE_VERSION = "0.1.0"
 EXIT_OK, EXIT_USAGE, EXIT_INSTRUMENT, EXIT_GATE, EXIT_ABORTED = 0, 2, 3, 4, 130
-
-
-def software_version() -> str:
-    """Return the installed fluxcal version."""
-    try:
-        from importlib.metadata import version
-
-        return version("fluxcal")
-    except Exception:  # noqa: BLE001 - running from a source tree
-        return SOFTWARE_VERSION
 
 
 def session_meta(procedure: Procedure, bench_meta: dict[str, Any]) -> dict[str, Any]:

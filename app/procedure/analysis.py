@@ -24,6 +24,7 @@ from app.procedure.figures import (
     SweepCurve,
 )
 from app.procedure.recording import StepRecord
+from app.version import software_version
 from calibration import geometry, heading, noise, solvers, sweep
 from calibration.errors import CalibrationError
 
@@ -72,8 +73,6 @@ def analyze_records(
     records: dict[str, StepRecord], procedure: Procedure, meta: dict[str, Any]
 ) -> Analysis:
     """Analyse every recorded step; return calibration.json's dict and the plot data."""
-    from app.runner import software_version
-
     cal: dict[str, Any] = {
         "schema": SCHEMA,
         "sensor_id": procedure.sensor_id,
