@@ -227,6 +227,9 @@ def monitor(
         prompt=console_prompt,
     ) as b:
         live = LiveField(cal)
+        if config.turntable.driver == "sim":
+            # the virtual sensor starts inside the shielded coil; monitor it in the Earth's field
+            b.turntable.set_orientation(0.0, site="earth", mount="upright")
         b.daq.configure(
             rate_hz=config.daq.rate_hz,
             range_v=config.daq.range_v,
