@@ -13,7 +13,10 @@ Layout (schema ``fluxcal.session/1``)::
     /results             attrs: calibration_json
 
 The file is flushed after each step and every few seconds of acquisition; a run killed half-way
-leaves every completed step readable. Nothing here is pickled; strings are JSON.
+leaves every completed step readable. It is written in the HDF5 1.8 file format (``LIBVER``):
+the newest format marks a file "open for writing" in its superblock, and HDF5 then refuses to
+open a file whose writer was killed, which would lose the whole session. Nothing here is
+pickled; strings are JSON.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from instruments.interfaces import Block
 SCHEMA = "fluxcal.session/1"
 FLUSH_EVERY_S = 5.0
 _CHUNK = 8192
+LIBVER = "v108"
+"""Lowest HDF5 format version used: 1.8 has metadata checksums and no write-open flag."""
 
 
 class SessionError(ConfigError):
@@ -55,7 +60,7 @@ class SessionWriter:
     def __init__(self, path: str | Path, meta: dict[str, Any]) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = h5py.File(self.path, "w", libver="latest")
+        self._file = h5py.File(self.path, "w", libver=LIBVER)
         self._file.attrs["schema"] = SCHEMA
         for key, value in meta.items():
             self._file.attrs[key] = value if isinstance(value, str) else json.dumps(value)
