@@ -21,6 +21,8 @@ pickled; strings are JSON.
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -52,22 +54,150 @@ class SessionData:
     meta: dict[str, Any]
     steps: dict[str, StepRecord] = field(default_factory=dict)
     results: dict[str, Any] | None = None
+    damaged: dict[str, str] = field(default_factory=dict)
+    """Step groups that could not be read (cut short by a crash or a full disk): why."""
+
+
+class SessionWriteError(SessionError):
+    """The session file could not be written (disk full, medium gone, no permission)."""
+
+
+class _GuardedFile(io.RawIOBase):
+    """The session file as HDF5 sees it; a failed write moves it into memory.
+
+    HDF5 is not built to go on after a failed write: its next flush fails again and closing the
+    file may crash the process. So the first OSError from the disk (ENOSPC, EIO, ...) is
+    recorded in ``error`` and the file's bytes move into memory, where HDF5 finishes its work
+    unharmed. The file on disk stays as it was when the write failed, which is what a killed
+    writer leaves: every step completed and flushed before it is readable.
+    """
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self._disk = open(path, "w+b", buffering=0)
+        self._memory: io.BytesIO | None = None
+        self.error: OSError | None = None
+
+    def _target(self) -> Any:
+        return self._disk if self._memory is None else self._memory
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        return int(self._target().seek(offset, whence))
+
+    def tell(self) -> int:
+        return int(self._target().tell())
+
+    def readinto(self, buffer: Any) -> int:
+        return int(self._target().readinto(buffer))
+
+    def write(self, data: Any) -> int:
+        view = memoryview(data).cast("B")
+        if self._memory is None:
+            start = self._disk.tell()
+            try:
+                done = 0
+                while done < len(view):
+                    done += _disk_write(self._disk, view[done:])
+                return len(view)
+            except OSError as exc:
+                self._fail(exc, start)
+        assert self._memory is not None
+        return int(self._memory.write(view))
+
+    def truncate(self, size: int | None = None) -> int:
+        if self._memory is None:
+            try:
+                return int(self._disk.truncate(size))
+            except OSError as exc:
+                self._fail(exc, self._disk.tell())
+        assert self._memory is not None
+        return int(self._memory.truncate(size))
+
+    def flush(self) -> None:
+        if self._memory is None and not self._disk.closed:
+            self._disk.flush()
+
+    def close(self) -> None:
+        if not self._disk.closed:
+            self._disk.close()
+        super().close()
+
+    def _fail(self, exc: OSError, position: int) -> None:
+        self.error = exc
+        self._disk.seek(0)
+        self._memory = io.BytesIO(self._disk.read())
+        self._memory.seek(position)
+
+
+def _disk_write(disk: Any, data: memoryview) -> int:
+    """Write to the session's disk file; return the bytes written (tests replace this)."""
+    written = disk.write(data)
+    if not written:
+        raise OSError(errno.EIO, "the disk accepted no bytes")
+    return int(written)
 
 
 class SessionWriter:
-    """Write a session file as the run goes; use as a context manager."""
+    """Write a session file as the run goes; use as a context manager.
+
+    When the disk fails (full, removed), the call that met it raises ``SessionWriteError`` and
+    so does every later one; ``close()`` never raises, ``error`` keeps the failure, and the file
+    keeps every step completed before it.
+    """
 
     def __init__(self, path: str | Path, meta: dict[str, Any]) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = h5py.File(self.path, "w", libver=LIBVER)
-        self._file.attrs["schema"] = SCHEMA
-        for key, value in meta.items():
-            self._file.attrs[key] = value if isinstance(value, str) else json.dumps(value)
-        self._file.create_group("steps")
-        self._file.flush()
+        self._completed: list[str] = []
+        self._disk = _GuardedFile(self.path)
+        try:
+            self._file = h5py.File(self._disk, "w", libver=LIBVER)
+            self._file.attrs["schema"] = SCHEMA
+            for key, value in meta.items():
+                self._file.attrs[key] = value if isinstance(value, str) else json.dumps(value)
+            self._file.create_group("steps")
+            self._file.flush()
+            self._check()
+        except BaseException:
+            self.close()
+            raise
         self._count = 0
         self._last_flush = time.monotonic()
+
+    @property
+    def error(self) -> SessionWriteError | None:
+        """Return the write failure met so far (None while the file is being written)."""
+        if self._disk.error is None:
+            return None
+        exc = self._disk.error
+        cause = exc.strerror or str(exc)
+        if exc.errno == errno.ENOSPC:
+            cause = f"{cause}: the disk is full"
+        kept = ", ".join(self._completed) or "none"
+        return SessionWriteError(
+            f"could not write the session file {self.path} ({cause}). Free space on that disk "
+            f"or give another --out, then run again; the steps completed before the failure "
+            f"({kept}) are kept in the file."
+        )
+
+    @property
+    def completed_steps(self) -> list[str]:
+        """Return the names of the steps written complete so far, in order."""
+        return list(self._completed)
+
+    def _check(self) -> None:
+        error = self.error
+        if error is not None:
+            raise error
 
     def __enter__(self) -> SessionWriter:
         return self
@@ -77,6 +207,7 @@ class SessionWriter:
 
     def begin_step(self, record: StepRecord) -> None:
         """Create the step's group; blocks follow with ``append``."""
+        self._check()
         self._count += 1
         group = self._file["steps"].create_group(f"{self._count:02d}_{record.name}")
         group.attrs["name"] = record.name
@@ -87,9 +218,11 @@ class SessionWriter:
         group.create_dataset("b_t", (3, 0), maxshape=(3, None), chunks=(3, _CHUNK), dtype="f8")
         self._group = group
         self._file.flush()
+        self._check()
 
     def append(self, block: Block, b_t: np.ndarray) -> None:
         """Append one block of raw samples and the commanded field for each sample."""
+        self._check()
         g = self._group
         n0 = g["t_s"].shape[0]
         n1 = n0 + block.n
@@ -102,9 +235,11 @@ class SessionWriter:
         if time.monotonic() - self._last_flush > FLUSH_EVERY_S:
             self._file.flush()
             self._last_flush = time.monotonic()
+        self._check()
 
     def end_step(self, record: StepRecord) -> None:
         """Write the step's states and status, then flush the file to disk."""
+        self._check()
         g = self._group
         s = g.create_group("states")
         states = record.states
@@ -121,22 +256,35 @@ class SessionWriter:
         g.attrs["attrs_json"] = json.dumps(record.attrs)
         g.attrs["status"] = record.status
         self._file.flush()
+        self._check()
+        if record.status == "complete":
+            self._completed.append(record.name)
 
     def write_results(self, calibration: dict[str, Any]) -> None:
         """Store the calibration (the same dict as calibration.json)."""
+        self._check()
         group = self._file.require_group("results")
         group.attrs["calibration_json"] = json.dumps(calibration)
         self._file.flush()
+        self._check()
 
     def close(self) -> None:
-        """Flush and close the file (idempotent)."""
-        if self._file.id.valid:
-            self._file.flush()
-            self._file.close()
+        """Flush and close the file (idempotent; a write failure stays in ``error``)."""
+        file = getattr(self, "_file", None)
+        try:
+            if file is not None and file.id.valid:
+                file.flush()
+                file.close()
+        finally:
+            self._disk.close()
 
 
 def read_session(path: str | Path) -> SessionData:
-    """Read a session file back: every step that has a status, and the results if present."""
+    """Read a session file back: every step that has a status, and the results if present.
+
+    A step group that cannot be read (the writer died inside it) is left out and named in
+    ``damaged``; every step before it is returned whole.
+    """
     path = Path(path)
     if not path.exists():
         raise SessionError(f"session file {path} does not exist; check the path.")
@@ -156,11 +304,15 @@ def read_session(path: str | Path) -> SessionData:
         meta = {k: _attr(v) for k, v in f.attrs.items()}
         data = SessionData(meta=meta)
         for key in sorted(f.get("steps", {})):
-            g = f["steps"][key]
             try:
-                data.steps[str(g.attrs["name"])] = _read_step(g)
+                g = f["steps"][key]
+                record = _read_step(g)
             except (KeyError, OSError, ValueError) as exc:
-                raise SessionError(f"{path}: step {key} is damaged ({exc}).") from None
+                # A step the writer was in when it died (killed, disk full) may be cut short
+                # anywhere; the steps before it are whole. Keep going, and say what was lost.
+                data.damaged[key] = str(exc)
+                continue
+            data.steps[record.name] = record
         if "results" in f and "calibration_json" in f["results"].attrs:
             data.results = json.loads(f["results"].attrs["calibration_json"])
     return data

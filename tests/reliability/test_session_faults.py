@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import errno
 import signal
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from app.procedure.session import read_session
+import app.procedure.session as session_module
+from app.procedure.recording import StateRecord, StepRecord
+from app.procedure.session import SessionWriteError, SessionWriter, read_session
+from instruments.interfaces import Block
 from tests.reliability.harness import REPO, child_env
 
 # A writer that completes two steps, starts a third and keeps appending to it until killed.
@@ -76,3 +81,77 @@ def test_a_writer_killed_mid_step_leaves_every_completed_step_readable(
     # the step in progress is marked as such (its samples up to the last flush, or none)
     assert data.steps["sweep"].status == "running"
     assert np.all(data.steps["sweep"].raw_v == 9.0)
+
+
+def _disk_fills_at(monkeypatch: pytest.MonkeyPatch, limit_bytes: int) -> None:
+    """Make the session's disk full at ``limit_bytes``: a partial write, then ENOSPC."""
+    real = session_module._disk_write
+
+    def write(disk: Any, data: memoryview) -> int:
+        room = limit_bytes - disk.tell()
+        if room >= len(data):
+            return real(disk, data)
+        if room > 0:
+            real(disk, data[:room])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(session_module, "_disk_write", write)
+
+
+def _complete_step(writer: SessionWriter, name: str, value: float) -> None:
+    rec = StepRecord(name, 100.0)
+    writer.begin_step(rec)
+    writer.append(Block(0.0, 100.0, np.full((3, 100), value), 0), np.zeros((3, 100)))
+    rec.states.append(StateRecord("all", 0, 100))
+    rec.status = "complete"
+    writer.end_step(rec)
+
+
+@pytest.mark.parametrize("room_bytes", [0, 1000, 100_000, 1_000_000])
+def test_a_full_disk_is_a_session_error_that_keeps_the_completed_steps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, room_bytes: int
+) -> None:
+    path = tmp_path / "session.h5"
+    writer = SessionWriter(path, {"sensor_id": "full"})
+    with writer:
+        _complete_step(writer, "connect", 1.0)
+        _complete_step(writer, "reference", 2.0)
+        _disk_fills_at(monkeypatch, path.stat().st_size + room_bytes)
+        with pytest.raises(SessionWriteError) as info:
+            writer.begin_step(StepRecord("sweep", 100.0))
+            for k in range(0, 10_000_000, 8192):
+                writer.append(Block(k / 100, 100.0, np.ones((3, 8192)), k), np.zeros((3, 8192)))
+        # every later call says the same and writes nothing
+        with pytest.raises(SessionWriteError):
+            writer.end_step(StepRecord("sweep", 100.0))
+    monkeypatch.undo()
+    message = str(info.value)
+    assert "No space left on device: the disk is full" in message
+    assert "Free space" in message and "(connect, reference) are kept" in message
+    assert writer.error is not None  # close() kept it and did not raise
+    data = read_session(path)
+    assert [data.steps[n].status for n in ("connect", "reference")] == ["complete"] * 2
+    np.testing.assert_array_equal(data.steps["reference"].raw_v, np.full((3, 100), 2.0))
+    # the step the disk filled in is either cut short or named as damaged, never complete
+    assert "sweep" not in data.steps or data.steps["sweep"].status == "running"
+    assert "sweep" in data.steps or list(data.damaged) == ["03_sweep"]
+
+
+def test_a_disk_that_fails_while_closing_leaves_the_error_for_the_caller(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "session.h5"
+    writer = SessionWriter(path, {"sensor_id": "gone"})
+    _complete_step(writer, "connect", 1.0)
+    writer.begin_step(StepRecord("reference", 100.0))
+    writer.append(Block(0.0, 100.0, np.ones((3, 20000)), 0), np.zeros((3, 20000)))
+
+    def write(disk: Any, data: memoryview) -> int:
+        raise OSError(errno.EIO, "Input/output error")  # the medium is gone
+
+    monkeypatch.setattr(session_module, "_disk_write", write)
+    writer.close()  # never raises
+    monkeypatch.undo()
+    assert isinstance(writer.error, SessionWriteError)
+    assert "Input/output error" in str(writer.error) and "(connect) are kept" in str(writer.error)
+    assert read_session(path).steps["connect"].status == "complete"
