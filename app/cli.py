@@ -132,12 +132,30 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(args, exc, EXIT_ABORTED)
     except InstrumentError as exc:
         return _fail(args, exc, EXIT_INSTRUMENT)
+    except OSError as exc:
+        # a file that cannot be read or written (disk full, no permission, not a file)
+        return _fail(args, exc, EXIT_USAGE, _describe_os_error(exc))
 
 
-def _fail(args: argparse.Namespace, exc: BaseException, code: int) -> int:
+def _describe_os_error(exc: OSError) -> str:
+    where = f" {exc.filename}" if exc.filename else ""
+    return (
+        f"cannot use{where}: {exc.strerror or exc}. Check the path, its permissions and the "
+        "free space on its disk."
+    )
+
+
+_CONTROL = {c: f"\\x{c:02x}" for c in [*range(0x20), *range(0x7F, 0xA0)] if c != 0x0A}
+
+
+def _fail(
+    args: argparse.Namespace, exc: BaseException, code: int, message: str | None = None
+) -> int:
     if args.debug:
         traceback.print_exception(exc)
-    print(f"fluxcal {args.command}: {exc}", file=sys.stderr)
+    # A message may quote text from a file: never let it drive the terminal (escape codes).
+    text = (str(exc) if message is None else message).translate(_CONTROL)
+    print(f"fluxcal {args.command}: {text}", file=sys.stderr)
     return code
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from app.procedure.analysis import Analysis, analyze_records, gates_failed
 from app.procedure.config import Procedure, load_procedure
 from app.procedure.events import Event, Log, Progress, StepFinished, StepStarted
-from app.procedure.sequence import Sequence
+from app.procedure.sequence import RunResult, Sequence
 from app.procedure.session import SessionWriter, read_session
 from app.version import software_version
 from instruments.bench import open_bench, resolve_bench
@@ -53,6 +53,9 @@ class ConsolePrinter:
 
     def __call__(self, event: Event) -> None:
         if self.quiet:
+            # an error (above all a failed safe_off) is never kept from the operator
+            if isinstance(event, Log) and event.level == "error":
+                print(f"  error: {event.message}", file=sys.stderr, flush=True)
             return
         if isinstance(event, StepStarted):
             print(f"[{event.index + 1}/{event.total}] {event.step}", flush=True)
@@ -128,16 +131,40 @@ def calibrate(
             with abort_on_signals(abort):
                 result = Sequence(b, proc, session, on_event=printer, abort=abort).run()
     if result.status == "aborted":
+        coils = "coils at zero" if result.coils_safe else COILS_MAYBE_ON
         print(
-            f"fluxcal calibrate: aborted; coils at zero; session kept in {out / 'session.h5'}.",
+            f"fluxcal calibrate: aborted; {coils}; session kept in {out / 'session.h5'}.",
             file=sys.stderr,
         )
         return EXIT_ABORTED
     if result.error is not None:
+        _explain_failure(result, session)
         raise result.error
+    if session.error is not None:
+        raise session.error  # the run was whole, but the file could not be finished
     assert result.analysis is not None
     write_outputs(result.analysis, out)
     return _summarise(result.analysis.calibration, out)
+
+
+COILS_MAYBE_ON = (
+    "THE COILS MAY STILL BE ON: switch the supply's outputs off by hand and check its link"
+)
+
+
+def _explain_failure(result: RunResult, session: SessionWriter) -> None:
+    """Say on stderr where a failed run stopped, whether the coils are safe, what was kept."""
+    stopped = [name for name, rec in result.records.items() if rec.status != "complete"]
+    where = f" in the {stopped[-1]} step" if stopped else ""
+    coils = (
+        "the coils were ramped to zero and switched off" if result.coils_safe else COILS_MAYBE_ON
+    )
+    kept = ", ".join(session.completed_steps) or "none"
+    print(
+        f"fluxcal calibrate: stopped{where}; {coils}; the completed steps ({kept}) are kept in "
+        f"{session.path}. Fix the cause below, then run the same command again.",
+        file=sys.stderr,
+    )
 
 
 def analyze(
@@ -147,6 +174,12 @@ def analyze(
     out.mkdir(parents=True, exist_ok=True)
     if session:
         data = read_session(session)
+        for key, why in data.damaged.items():
+            print(
+                f"fluxcal analyze: step {key} of {session} could not be read ({why}); it was "
+                "cut short when the run died, and is left out.",
+                file=sys.stderr,
+            )
         proc_dict = data.meta.get("procedure_json", {})
         from app.procedure.config import parse_procedure
 

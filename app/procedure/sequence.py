@@ -52,6 +52,7 @@ class RunResult:
     calibration: dict[str, Any] | None
     error: BaseException | None = None
     analysis: Analysis | None = None
+    coils_safe: bool = True  # False: safe_off could not confirm every axis at 0 A and off
 
 
 def axis_directions() -> list[tuple[str, np.ndarray]]:
@@ -140,7 +141,7 @@ class Sequence:
         self._emit(Finished(status, calibration, None if error is None else str(error)))
         if status == "failed" and not isinstance(error, Exception):
             raise error  # KeyboardInterrupt, SystemExit: coils are already off
-        return RunResult(status, self.records, calibration, error, analysis)
+        return RunResult(status, self.records, calibration, error, analysis, self._coils_safe)
 
     # ------------------------------------------------------------------ steps
     def _step_connect(self) -> None:
@@ -456,6 +457,8 @@ class Sequence:
         left = wall / overall * (1 - overall) if overall > 1e-3 else math.nan
         self._emit(Progress(step, frac, overall, left))
 
+    _coils_safe = True
+
     def _shutdown(self) -> None:
         """Make the coils safe and stop the DAQ; keep what was recorded."""
         for name, rec in self.records.items():
@@ -468,7 +471,8 @@ class Sequence:
                     self._log("error", f"could not finish step {name} in the session: {exc}")
         try:
             self.bench.coil.safe_off()
-        except InstrumentError as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever it was, say so and stop the DAQ
+            self._coils_safe = False
             self._log("error", f"COILS MAY BE ON: safe_off failed: {exc}")
         try:
             self.bench.daq.stop()
