@@ -248,7 +248,9 @@ class CoilSeparationResult(JsonResult):
         coil_matrix_t_per_a: C (3, 3) T/A, column j = constant_j times unit axis j.
         coil_axes: the coil's constants (``sensitivity``, T/A), unit axes (rows), direction
             angles and inter-axis angles, with 1-sigma: the geometry of C^T.
-        ambient_t: b (3,) T, lab frame. ambient_drift_t_per_s: d (3,) T/s, or None (not fitted).
+        ambient_t: b (3,) T, lab frame (with the drift fitted: at the mean state time).
+        ambient_drift_t_per_s: d (3,) T/s, or None (not fitted). Fields are in the certificate's
+            scale (the gauge), which differs from the truth by the mean coil constant's error.
         parameter_names: names of the P fitted parameters, in the order of the covariance:
             M row-major, C row-major, b, o, then d when fitted.
         parameter_covariance: (P, P) covariance of the gauge-fixed parameters (SI units).
@@ -527,7 +529,7 @@ def separate_coil_errors(
 
     # Start: nominal C, M and o from the linear fit against R_k^T C_nom i_k, then b and o.
     x = np.einsum("kji,jk->ik", rot, nominal @ cur)
-    require_spanning(x, "the nominal coil fields in the sensor frame", min_spread, True, 4)
+    require_spanning(x, "R_k^T C_nom i_k (the coil fields seen by the sensor)", min_spread, True, 4)
     design = np.column_stack([x.T, np.ones(k)])
     sol = np.linalg.lstsq(design, v.T, rcond=None)[0]
     m0 = sol[:3].T
