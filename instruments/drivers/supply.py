@@ -36,6 +36,10 @@ DEFAULT_POLL_S = 0.05
 DEFAULT_RAMP_STEP_S = 0.05
 SAFE_OFF_ATTEMPTS = 3
 """How often safe_off sends 0 A and output-off to an axis whose confirmation failed."""
+DEFAULT_SAFE_OFF_PATIENCE_S = 10.0
+"""Wall seconds safe_off keeps retrying an axis it could not confirm (a link coming back)."""
+SAFE_OFF_RETRY_S = 0.25
+"""Wall seconds between those retries."""
 
 
 class CoilAxis(Protocol):
@@ -104,6 +108,10 @@ class ThreeAxisSupply:
         poll_s: interval between readback polls.
         ramp_step_s: nominal interval between ramp steps.
         clock: time source for every wait (default: the wall clock).
+        safe_off_patience_s: wall seconds ``safe_off`` goes on retrying an axis it could not
+            confirm at 0 A and off, for a link that drops out and comes back (0: no retries).
+        wall_clock: the wall clock those retries are timed on (a link comes back in wall
+            time, also when ``clock`` is an emulated bench's faster clock).
         name: the supply's name in messages.
     """
 
@@ -119,6 +127,8 @@ class ThreeAxisSupply:
         poll_s: float = DEFAULT_POLL_S,
         ramp_step_s: float = DEFAULT_RAMP_STEP_S,
         clock: Clock | None = None,
+        safe_off_patience_s: float = DEFAULT_SAFE_OFF_PATIENCE_S,
+        wall_clock: Clock | None = None,
         name: str = "coil supply",
     ) -> None:
         if len(axes) != 3:
@@ -132,6 +142,12 @@ class ThreeAxisSupply:
         self._poll_s = _check_positive("poll_s", poll_s)
         self._ramp_step_s = _check_positive("ramp_step_s", ramp_step_s)
         self._clock: Clock = clock if clock is not None else WallClock()
+        if not (math.isfinite(safe_off_patience_s) and safe_off_patience_s >= 0):
+            raise ConfigError(
+                f"safe_off_patience_s = {safe_off_patience_s} must be a finite number >= 0."
+            )
+        self._patience_s = float(safe_off_patience_s)
+        self._wall: Clock = wall_clock if wall_clock is not None else WallClock()
         self._name = name
 
     # --- CoilSupply -------------------------------------------------------------------------
@@ -210,9 +226,10 @@ class ThreeAxisSupply:
         """Ramp every axis to 0 A and switch it off, axis by axis, working around failures.
 
         A failed ramp step is followed by a direct step to 0 A; 0 A and output-off are sent up
-        to ``SAFE_OFF_ATTEMPTS`` times. Faults it worked around are logged; it raises
-        InstrumentError, naming each axis and its state, only for an axis it could not
-        confirm both at 0 A and off.
+        to ``SAFE_OFF_ATTEMPTS`` times, then retried every ``SAFE_OFF_RETRY_S`` for up to
+        ``safe_off_patience_s`` wall seconds while the axis stays unconfirmed. Faults it worked
+        around are logged; it raises InstrumentError, naming each axis and its state, only for
+        an axis it could not confirm both at 0 A and off.
         """
         notes: dict[str, list[str]] = {ax.axis: [] for ax in self._axes}
         for ax in self._axes:
@@ -225,20 +242,28 @@ class ThreeAxisSupply:
             except Exception as exc:  # noqa: BLE001 - the other axes must still be made safe
                 notes[ax.axis].append(f"before the ramp: {exc}")
         failed = self._ramp(np.zeros(3), self._max_slew, keep_going=True)
-        stuck: list[str] = []
+        zeroed: dict[str, bool] = {}
+        off: dict[str, bool] = {}
         for ax in self._axes:
-            zeroed = ax.axis not in failed
-            if not zeroed:
+            zeroed[ax.axis] = ax.axis not in failed
+            if not zeroed[ax.axis]:
                 notes[ax.axis].append(f"ramp: {failed[ax.axis]}")
                 # A step to zero beats a coil left energised; an absolute setpoint is safe to
                 # send again when its confirmation was lost.
-                zeroed = self._attempt(partial(ax.set_current, 0.0), "step to 0 A", notes[ax.axis])
-            off = self._attempt(partial(ax.set_output, False), "output off", notes[ax.axis])
+                zeroed[ax.axis] = self._attempt(
+                    partial(ax.set_current, 0.0), "step to 0 A", notes[ax.axis]
+                )
+            off[ax.axis] = self._attempt(
+                partial(ax.set_output, False), "output off", notes[ax.axis]
+            )
+        self._retry_until_safe(zeroed, off, notes)
+        stuck: list[str] = []
+        for ax in self._axes:
             for note in notes[ax.axis]:
                 log.warning("%s: safe_off axis %s: %s", self._name, ax.axis, note)
-            if not (zeroed and off):
-                current = "at 0 A" if zeroed else "current unknown"
-                state = f"{current}, output {'off' if off else 'maybe on'}"
+            if not (zeroed[ax.axis] and off[ax.axis]):
+                current = "at 0 A" if zeroed[ax.axis] else "current unknown"
+                state = f"{current}, output {'off' if off[ax.axis] else 'maybe on'}"
                 stuck.append(f"axis {ax.axis} ({state}): {'; '.join(notes[ax.axis])}")
         if stuck:
             raise InstrumentError(
@@ -247,9 +272,35 @@ class ThreeAxisSupply:
                 "other axes are at 0 A and off."
             )
 
+    def _retry_until_safe(
+        self, zeroed: dict[str, bool], off: dict[str, bool], notes: dict[str, list[str]]
+    ) -> None:
+        """Retry 0 A and output-off on unconfirmed axes for up to the patience, wall time."""
+        start_s = self._wall.now()
+        while not all(zeroed[a] and off[a] for a in zeroed):
+            if self._wall.now() - start_s + SAFE_OFF_RETRY_S > self._patience_s:
+                break
+            self._wall.sleep(SAFE_OFF_RETRY_S)
+            for ax in self._axes:
+                a = ax.axis
+                if zeroed[a] and off[a]:
+                    continue
+                last: list[str] = []
+                if not zeroed[a]:
+                    zeroed[a] = self._attempt(partial(ax.set_current, 0.0), "step to 0 A", last, 1)
+                if zeroed[a] and not off[a]:
+                    off[a] = self._attempt(partial(ax.set_output, False), "output off", last, 1)
+                if zeroed[a] and off[a]:
+                    waited_s = self._wall.now() - start_s
+                    notes[a].append(f"confirmed at 0 A and off after {waited_s:.2f} s of retries")
+                elif self._wall.now() - start_s + SAFE_OFF_RETRY_S > self._patience_s:
+                    notes[a].append(f"still failing after {self._patience_s:g} s: {last[-1]}")
+
     @staticmethod
-    def _attempt(action: Callable[[], None], what: str, notes: list[str]) -> bool:
-        for attempt in range(1, SAFE_OFF_ATTEMPTS + 1):
+    def _attempt(
+        action: Callable[[], None], what: str, notes: list[str], attempts: int = SAFE_OFF_ATTEMPTS
+    ) -> bool:
+        for attempt in range(1, attempts + 1):
             try:
                 action()
                 return True

@@ -523,7 +523,8 @@ def test_safe_off_keeps_going_when_one_axis_is_dead_then_names_it() -> None:
         ("z", "OUTP OFF", None),
         ("z", "SYST:ERR?", OK),
     ]
-    with expect_conversation(supply, script, links=XYZ) as coil:
+    # no patience: the three attempts only (test_supply.py covers the retries that follow)
+    with expect_conversation(supply, script, links=XYZ, safe_off_patience_s=0.0) as coil:
         coil.set_currents(np.full(3, 0.25))
         with pytest.raises(InstrumentError) as info:
             coil.safe_off()
