@@ -174,32 +174,50 @@ def check_samples(v_v: npt.ArrayLike) -> FloatArray:
     return v
 
 
-def algebraic_ellipsoid(v: FloatArray) -> tuple[FloatArray, FloatArray] | None:
-    """Return (Q, o) with (v - o)^T Q (v - o) = 1 from the algebraic quadric fit, or None.
+CONSTANT_MAGNITUDE_SPREAD = 1e-3
+"""Relative spread of F^2 below which the algebraic start treats the magnitude as constant."""
 
-    None when the best quadric is not an ellipsoid (Q not positive definite), which happens when
-    the points do not enclose a volume (too little of the sphere).
+
+def algebraic_ellipsoid(v: FloatArray, f: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    """Return (Q, o) with (v - o)^T Q (v - o) ~ F^2 from the algebraic quadric fit, or None.
+
+    The fit is the homogeneous least squares (smallest singular vector) of
+    ``v^T Q v - 2 l^T v + c - kappa F_n^2 = 0`` on centred and scaled data, for Q (symmetric),
+    l = Q o, c and kappa. With a (nearly) constant magnitude the c and kappa columns coincide,
+    so kappa is dropped and the magnitude's mean used. None when the best quadric is not an
+    ellipsoid (Q not positive definite): the points do not enclose a volume.
     """
     c0 = v.mean(axis=1)
     s0 = float(np.sqrt(np.mean(np.sum((v - c0[:, None]) ** 2, axis=0)))) or 1.0
+    f2 = f**2 / float(np.mean(f**2))
     x, y, z = (v - c0[:, None]) / s0
-    design = np.column_stack(
-        [x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z, np.ones_like(x)]
-    )
-    q = np.linalg.svd(design, full_matrices=False)[2][-1]
+    columns = [x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, -2 * x, -2 * y, -2 * z]
+    columns.append(np.ones_like(x))
+    varying = float(np.std(f2)) > CONSTANT_MAGNITUDE_SPREAD
+    if varying:
+        columns.append(-f2)
+    q = np.linalg.svd(np.column_stack(columns), full_matrices=False)[2][-1]
     quad = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
-    lin = q[6:9]
-    try:
-        centre = -np.linalg.solve(quad, lin)
-    except np.linalg.LinAlgError:
+    if np.sum(np.diag(quad)) < 0:
+        q, quad = -q, -quad
+    if not np.all(np.isfinite(quad)) or np.any(np.linalg.eigvalsh(quad) <= 0):
         return None
-    k = float(centre @ quad @ centre - q[9])
-    if k == 0.0:
-        return None
-    quad = quad / k
-    if np.any(np.linalg.eigvalsh(quad) <= 0):
-        return None
-    return quad / s0**2, c0 + s0 * centre
+    centre = np.linalg.solve(quad, q[6:9])
+    # (x - centre)^T quad (x - centre) = kappa F^2 - c + centre^T quad centre, = k F^2 / <F^2>.
+    if varying:
+        kappa = float(q[10])
+        if not kappa > 0:
+            return None
+        quad, c = quad / kappa, float(q[9]) / kappa
+        centre_term = float(centre @ quad @ centre)
+        if abs(centre_term - c) > 0.1 * float(np.mean(f2)):
+            return None  # the shells are not one ellipsoid scaled by F
+        k = 1.0
+    else:
+        k = float(centre @ quad @ centre - q[9])
+        if not k > 0:
+            return None
+    return quad / k * float(np.mean(f**2)) / s0**2, c0 + s0 * centre
 
 
 ModelFn = Callable[[FloatArray], tuple[FloatArray, FloatArray]]

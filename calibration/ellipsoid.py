@@ -161,16 +161,17 @@ def ellipsoid_calibration(
     v = check_samples(v_v)
     known = field_magnitude_t is not None
     f = field_magnitudes(field_magnitude_t, v.shape[1]) if known else np.ones(v.shape[1])
-    start = algebraic_ellipsoid(v)
+    start = algebraic_ellipsoid(v, f)
     if start is None:
         coverage = sphere_coverage(v - v.mean(axis=1, keepdims=True))
         raise GeometryError(
             "the outputs do not lie on an ellipsoid (the best quadric through them is not one), "
             f"so the rotations cover too little of the sphere: {coverage.message}"
+            + ("" if coverage.poor else "; turn the sensor about at least two different axes")
         )
     q, o0 = start
     f_mean = float(np.mean(f))
-    a0 = _sqrt_psd(q) * f_mean
+    a0 = _sqrt_psd(q)
     coverage = sphere_coverage(
         a0 @ (v - o0[:, None]),
         max_gap_deg=max_gap_deg,

@@ -202,17 +202,18 @@ def scalar_calibration(
     """
     v = check_samples(v_v)
     f = field_magnitudes(field_magnitude_t, v.shape[1])
-    start = algebraic_ellipsoid(v)
+    start = algebraic_ellipsoid(v, f)
     if start is None:
         coverage = sphere_coverage(v - v.mean(axis=1, keepdims=True))
         raise GeometryError(
             "the outputs do not lie on an ellipsoid (the best quadric through them is not one), "
             f"so the field directions cover too little of the sphere: {coverage.message}"
+            + ("" if coverage.poor else "; turn the sensor about at least two different axes")
         )
     q, o0 = start
     f_mean = float(np.mean(f))
-    # Q = A^T A / F^2 and A = M^-1, so M M^T = (F^2 Q)^-1: M is its (lower) Cholesky factor.
-    m0 = np.linalg.cholesky(np.linalg.inv(q * f_mean**2))
+    # Q = A^T A and A = M^-1, so M M^T = Q^-1: M is its (lower) Cholesky factor.
+    m0 = np.linalg.cholesky(np.linalg.inv(q))
     coverage = sphere_coverage(
         np.linalg.solve(m0, v - o0[:, None]),
         max_gap_deg=max_gap_deg,
