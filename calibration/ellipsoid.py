@@ -233,6 +233,8 @@ class FrameAlignment(JsonResult):
         rotation: U (3, 3), orthogonal: b_lab = U A (v - o).
         transfer_matrix: U A, the aligned transfer matrix (the unit of the A given).
         is_reflection: det U = -1 (the sensor is the mirror image of its ellipsoid frame).
+        handedness_determined: the directions span 3-D, so they tell a rotation from a
+            reflection; with coplanar directions U is taken as a proper rotation.
         rotation_angle_deg: the angle of U (of -U for a reflection), degrees.
         residual_rms_deg: rms angle between U b_cal and the reference directions, degrees.
         n_directions: directions used.
@@ -243,6 +245,7 @@ class FrameAlignment(JsonResult):
     rotation: FloatArray
     transfer_matrix: FloatArray
     is_reflection: bool
+    handedness_determined: bool
     rotation_angle_deg: float
     residual_rms_deg: float
     n_directions: int
@@ -261,8 +264,8 @@ def align_frame(
     transfer_matrix: (3, 3) A of an ellipsoid or scalar calibration; offset_v: (3,) o; v_v:
     (3, N) outputs in N >= 2 orientations whose lab-frame field directions are known,
     ``reference_directions`` (3, N) (any lengths: only directions are used). The solution is the
-    orthogonal Procrustes (Kabsch) fit of the unit vectors; with ``allow_reflection`` False, U is
-    kept a proper rotation.
+    orthogonal Procrustes (Kabsch) fit of the unit vectors; with ``allow_reflection`` False, or
+    with coplanar directions (two tell no handedness), U is kept a proper rotation.
     """
     a = as_array(transfer_matrix, "transfer_matrix", (3, 3))
     o = as_array(offset_v, "offset_v", (3,))
@@ -291,7 +294,8 @@ def align_frame(
             "upright and after a 90 deg turn about a horizontal axis"
         )
     u = zt.T @ w.T
-    if not allow_reflection and np.linalg.det(u) < 0:
+    determined = bool(s[2] >= MIN_ALIGN_SPREAD * s[0])
+    if (not allow_reflection or not determined) and np.linalg.det(u) < 0:
         u = zt.T @ np.diag([1.0, 1.0, -1.0]) @ w.T
     reflection = bool(np.linalg.det(u) < 0)
     proper = -u if reflection else u
@@ -302,6 +306,7 @@ def align_frame(
         rotation=u,
         transfer_matrix=u @ a,
         is_reflection=reflection,
+        handedness_determined=determined,
         rotation_angle_deg=angle,
         residual_rms_deg=float(np.degrees(np.sqrt(np.mean(err**2)))),
         n_directions=int(v.shape[1]),
