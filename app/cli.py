@@ -96,7 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, metavar="X")
     p.add_argument("--state-file", metavar="F")
     p.add_argument("--write-bench-file", metavar="F")
-    p.add_argument("--fault", action="append", default=[], metavar="NAME[@SECONDS]")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="NAME[@SECONDS][:DURATION]",
+        help="inject a fault SECONDS of bench time after the first client connects",
+    )
 
     p = sub.add_parser("gui", help="open the desktop app")
     _add_bench_args(p)

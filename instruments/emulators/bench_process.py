@@ -6,8 +6,10 @@ backed by one ``VirtualBench`` whose clock is paced at ``--speed`` times real ti
 listens it prints the addresses and writes a ready-to-use bench file; it keeps a JSON state
 file current (coil currents, outputs, injected faults) and stops cleanly on SIGINT/SIGTERM.
 
-Faults (``--fault NAME[@SECONDS]``) are injected SECONDS of bench time after the first client
-connection (default 2 s).
+Faults (``--fault NAME[@SECONDS][:DURATION]``) are injected SECONDS of bench time after the
+first client connection (default 2 s). DURATION, wall seconds, sets how long an episode of
+``coil-link-drop``, ``coil-slow``, ``coil-stuck`` or ``daq-stall`` lasts (their defaults are in
+``FaultSettings`` and ``instruments.sim.bench.DAQ_STALL_S``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import argparse
 import json
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -23,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from instruments.emulators.scpi_servers import FaultSettings
 from instruments.errors import ConfigError
 from instruments.sim.bench import FAULTS, VirtualBench
 from instruments.sim.clock import SimClock
@@ -32,15 +36,28 @@ DEFAULT_FAULT_DELAY_S = 2.0
 STATE_PERIOD_S = 0.1
 
 
+DURATION_FIELDS = {
+    "coil-link-drop": "drop_s",
+    "coil-slow": "slow_s",
+    "coil-stuck": "stuck_s",
+    "daq-stall": "stall_s",
+}
+"""The faults whose episode length ``:DURATION`` sets, and the setting it goes to."""
+_FAULT_SPEC = re.compile(r"(?P<name>[^@:]*)(?:@(?P<at>[^:]*))?(?::(?P<duration>.*))?")
+
+
 @dataclass(frozen=True)
 class FaultPlan:
     name: str
     at_s: float  # bench seconds after the first client connection
+    duration_s: float | None = None  # wall seconds the episode lasts (None: the default)
 
 
 def parse_fault(text: str) -> FaultPlan:
-    """Parse ``NAME[@SECONDS]``."""
-    name, _, at = text.partition("@")
+    """Parse ``NAME[@SECONDS][:DURATION]``."""
+    match = _FAULT_SPEC.fullmatch(text)
+    assert match is not None  # every string matches: each part may be empty
+    name, at, duration = match.group("name", "at", "duration")
     if name not in FAULTS:
         raise ConfigError(f"unknown fault {name!r}; the faults are {', '.join(sorted(FAULTS))}.")
     try:
@@ -49,7 +66,32 @@ def parse_fault(text: str) -> FaultPlan:
         raise ConfigError(f"--fault {text}: SECONDS must be a number, e.g. {name}@5.") from None
     if not (math.isfinite(at_s) and at_s >= 0):
         raise ConfigError(f"--fault {text}: SECONDS must be >= 0.")
-    return FaultPlan(name, at_s)
+    if duration is None:
+        return FaultPlan(name, at_s)
+    if name not in DURATION_FIELDS:
+        raise ConfigError(
+            f"--fault {text}: {name} has no duration; only "
+            f"{', '.join(DURATION_FIELDS)} take :DURATION."
+        )
+    try:
+        duration_s = float(duration)
+    except ValueError:
+        duration_s = math.nan
+    if not (math.isfinite(duration_s) and 0 < duration_s <= 3600):
+        raise ConfigError(
+            f"--fault {text}: DURATION must be a number of seconds in (0, 3600], e.g. {name}@5:3."
+        )
+    return FaultPlan(name, at_s, duration_s)
+
+
+def fault_settings(plans: list[FaultPlan]) -> FaultSettings:
+    """Return the serial emulators' fault settings with the plans' durations (last one wins)."""
+    changes = {
+        DURATION_FIELDS[p.name]: p.duration_s
+        for p in plans
+        if p.duration_s is not None and p.name != "daq-stall"
+    }
+    return FaultSettings(**changes)  # type: ignore[arg-type]
 
 
 def certificate_constant(k_t_per_a: float) -> float:
@@ -122,11 +164,19 @@ class BenchProcess:
         self.scenario = load_scenario(scenario)
         self.speed = speed
         self.bench = VirtualBench(self.scenario, SimClock(speed=speed))
+        for plan in faults:
+            if plan.name == "daq-stall" and plan.duration_s is not None:
+                self.bench.stall_s = plan.duration_s
         self.faults = sorted(faults, key=lambda f: f.at_s)
         self._stop = threading.Event()
         self._started: list[Any] = []
         try:
-            self.coil = serve_coil(self.bench, coil, coil_listen)  # type: ignore[arg-type]
+            self.coil = serve_coil(
+                self.bench,
+                coil,  # type: ignore[arg-type]
+                coil_listen,
+                faults=fault_settings(faults),
+            )
             self._started.append(self.coil)
             self.turntable = serve_turntable(self.bench, turntable_listen)
             self._started.append(self.turntable)

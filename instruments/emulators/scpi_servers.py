@@ -15,10 +15,15 @@ repeat). Durations are wall seconds, as seen by the client on the link:
 - ``coil-link-drop``: the connection is closed and new ones are closed at once for ``drop_s``
   (on a pty: input is ignored and nothing answers, a pulled cable), then it accepts again.
 - ``coil-garbage``: the next ``garbage_replies`` replies are garbled (non-ASCII bytes).
+- ``coil-partial``: the next ``partial_replies`` replies stop half-way, without their
+  terminator (a line cut short, e.g. by a buffer overrun in a serial adapter).
 - ``coil-error``: one entry ``error`` is put in the error queue.
 - ``coil-slow``: for ``slow_s``, every reply comes ``reply_delay_s`` late (``slow_mode =
   "reply"``) or the output slews at ``slow_slew_a_per_s`` of bench time so the readback lags
   (``slow_mode = "slew"``).
+- ``coil-stuck``: for ``stuck_s``, the outputs slew at ``slow_slew_a_per_s`` of bench time, so
+  the coil does not reach its setpoint (an open circuit, compliance reached) and the readback
+  disagrees.
 """
 
 from __future__ import annotations
@@ -70,11 +75,13 @@ class FaultSettings:
 
     drop_s: float = 1.0
     garbage_replies: int = 3
+    partial_replies: int = 3
     error: tuple[int, str] = (-300, "Device-specific error")
     slow_s: float = 3.0
     slow_mode: Literal["reply", "slew"] = "reply"
     reply_delay_s: float = 1.5
     slow_slew_a_per_s: float = 0.01
+    stuck_s: float = 5.0
     seed: int = 1
 
 
@@ -510,7 +517,9 @@ class LineServer:
         self._pending: list[str] = []
         self._drop_until = 0.0
         self._garbage_left = 0
+        self._partial_left = 0
         self._slow_until = 0.0
+        self._slew_until = 0.0
         self._slewing = False
         self.first_connection_s: float | None = None
         """Bench time of the first client contact (None until then)."""
@@ -685,6 +694,9 @@ class LineServer:
             if self._garbage_left > 0:
                 self._garbage_left -= 1
                 data = self._garbage() + self._term
+            elif self._partial_left > 0:
+                self._partial_left -= 1
+                data = data[: max(1, len(reply) // 2)]  # cut short: no terminator
             slow = time.monotonic() < self._slow_until and self._settings.slow_mode == "reply"
         if slow and self._stop.wait(self._settings.reply_delay_s):
             return
@@ -715,7 +727,7 @@ class LineServer:
             self._start_episode(name)
         self._pending.clear()
         self._listed = listed
-        if self._slewing and time.monotonic() >= self._slow_until:
+        if self._slewing and time.monotonic() >= self._slew_until:
             self._slewing = False
             self.device.set_slew_limit(None)
 
@@ -731,13 +743,21 @@ class LineServer:
                 self._client = None
         elif name == "coil-garbage":
             self._garbage_left = s.garbage_replies
+        elif name == "coil-partial":
+            self._partial_left = s.partial_replies
         elif name == "coil-error":
             self.device.push_error(*s.error)
         elif name == "coil-slow":
             self._slow_until = time.monotonic() + s.slow_s
             if s.slow_mode == "slew":
-                self._slewing = True
-                self.device.set_slew_limit(s.slow_slew_a_per_s)
+                self._slew_for(s.slow_s)
+        elif name == "coil-stuck":
+            self._slew_for(s.stuck_s)
+
+    def _slew_for(self, duration_s: float) -> None:
+        self._slew_until = max(self._slew_until, time.monotonic() + duration_s)
+        self._slewing = True
+        self.device.set_slew_limit(self._settings.slow_slew_a_per_s)
 
     def _close_all(self) -> None:
         with self._lock:

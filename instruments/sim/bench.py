@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -66,13 +67,23 @@ SATURATION_KNEE_FRACTION = 0.25
 AUTO_RANGE_NOISE_SIGMAS = 5.0
 """``auto`` leaves room for this many standard deviations of noise above the largest signal."""
 
-BENCH_FAULTS = ("sensor-saturation", "daq-overflow")
+BENCH_FAULTS = ("sensor-saturation", "daq-overflow", "daq-stall")
 """Faults the bench itself acts on."""
 
-LINK_FAULTS = ("coil-link-drop", "coil-garbage", "coil-error", "coil-slow")
+LINK_FAULTS = (
+    "coil-link-drop",
+    "coil-garbage",
+    "coil-partial",
+    "coil-error",
+    "coil-slow",
+    "coil-stuck",
+)
 """Faults the serial emulators act on; the bench only records them in ``faults``."""
 
 FAULTS = BENCH_FAULTS + LINK_FAULTS
+
+DAQ_STALL_S = 5.0
+"""Wall seconds a ``daq-stall`` keeps the DAQ from delivering (a USB transfer that hangs)."""
 
 _SITES = ("coil", "earth")
 _MOUNTS = ("upright", "flipped-x", "side-x")
@@ -251,6 +262,9 @@ class VirtualBench:
         self._last_lost = 0
         self._ao_pending: tuple[Float64Array, float] | None = None
         self._overflow_pending = False
+        self._stall_until_wall_s = 0.0
+        self.stall_s = DAQ_STALL_S
+        """How long the next ``daq-stall`` lasts, wall seconds."""
         self.faults: list[str] = []
         """Faults injected so far (names from ``FAULTS``); emulators may append link faults."""
 
@@ -463,6 +477,7 @@ class VirtualBench:
             acq = self._require_acq()
             self._check_overflow(acq)
             t_last = acq.t0_s + (acq.cursor + n - 1) / acq.rate_hz
+        self._wait_out_stall(timeout_s, n, acq.rate_hz)
         self._wait_until(t_last, timeout_s, n, acq.rate_hz)
         with self._lock:
             if self._acq is not acq:
@@ -494,6 +509,8 @@ class VirtualBench:
                 self.faults.append(name)
             if name == "daq-overflow":
                 self._overflow_pending = True
+            if name == "daq-stall":
+                self._stall_until_wall_s = time.monotonic() + self.stall_s
 
     def clear_fault(self, name: str) -> None:
         """Clear an injected fault (no error if it was not active)."""
@@ -502,6 +519,8 @@ class VirtualBench:
                 self.faults.remove(name)
             if name == "daq-overflow":
                 self._overflow_pending = False
+            if name == "daq-stall":
+                self._stall_until_wall_s = 0.0
 
     def has_fault(self, name: str) -> bool:
         """True when fault ``name`` is active."""
@@ -669,6 +688,20 @@ class VirtualBench:
             f"holds {acq.buffer_samples} samples ({acq.buffer_samples / acq.rate_hz:g} s): read "
             "more often or in larger blocks (like DAQmx error -200279)."
         )
+
+    def _wait_out_stall(self, timeout_s: float | None, n: int, rate_hz: float) -> None:
+        """Block while an injected ``daq-stall`` lasts; past ``timeout_s`` (wall): time out."""
+        left_s = self._stall_until_wall_s - time.monotonic()
+        if left_s <= 0:
+            return
+        if timeout_s is not None and left_s > timeout_s:
+            time.sleep(timeout_s)
+            raise DaqTimeoutError(
+                f"virtual DAQ: {n} samples at {rate_hz:g} Hz did not arrive within {timeout_s:g} s "
+                "(injected fault 'daq-stall': the device stopped delivering); check its cable "
+                "and power, or give a longer timeout."
+            )
+        time.sleep(left_s)
 
     def _wait_until(self, t_s: float, timeout_s: float | None, n: int, rate_hz: float) -> None:
         clock = self._clock

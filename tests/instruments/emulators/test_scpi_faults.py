@@ -185,3 +185,37 @@ def test_a_fault_triggered_on_one_link_names_that_axis(make_rig: Any, listen: st
     rig.coil.safe_off()
     rig.assert_safe()
     assert [s.episodes for s in rig.group.servers] == [[], ["coil-link-drop"], []]
+
+
+@pytest.mark.parametrize("listen", TRANSPORTS)
+def test_replies_cut_short_are_a_link_error_naming_the_partial_reply(
+    make_rig: Any, listen: str
+) -> None:
+    rig = make_rig("kepco-bop", listen)
+    rig.bench.inject_fault("coil-partial")
+    with pytest.raises(LinkError) as info:
+        rig.coil.read_currents()  # all three attempts of the query are cut short
+    message = str(info.value)
+    assert "axis x: only a partial reply b'" in message and "'MEAS:CURR?'" in message
+    assert "failed 3 times" in message
+    assert rig.group.servers[0].episodes == ["coil-partial"]
+    rig.coil.safe_off()  # the burst is over: the next replies are whole
+    rig.assert_safe()
+
+
+@pytest.mark.parametrize("listen", TRANSPORTS)
+def test_a_stuck_coil_does_not_reach_its_setpoint_until_the_episode_ends(
+    make_rig: Any, listen: str
+) -> None:
+    # Slewing at 0.01 A/s, a 0.3 A step is ~0.01 A along when the readback gives up (0.7 s).
+    stuck = FaultSettings(stuck_s=1.0)
+    rig = make_rig("kepco-bop", listen, stuck, readback_timeout_s=0.5)
+    rig.bench.inject_fault("coil-stuck")
+    with pytest.raises(ReadbackError, match=r"axis x reads \+0\.4\d+ A against the setpoint"):
+        rig.coil.set_currents(np.array([0.7, -0.3, 0.2]))
+    time.sleep(stuck.stuck_s)  # the episode ends: the same setpoint is reached and verified
+    rig.coil.set_currents(np.array([0.7, -0.3, 0.2]))
+    np.testing.assert_allclose(rig.coil.read_currents(), [0.7, -0.3, 0.2], atol=2e-3)
+    assert rig.group.servers[0].episodes == ["coil-stuck"]
+    rig.coil.safe_off()
+    rig.assert_safe()

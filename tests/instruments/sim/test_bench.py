@@ -547,6 +547,23 @@ def test_injected_daq_overflow_loses_the_next_read_and_counts_it() -> None:
         bench.inject_fault("gremlins")
 
 
+def test_injected_daq_stall_times_a_read_out_then_delivers_every_sample() -> None:
+    bench = VirtualBench(Scenario())  # free-running clock: only the stall takes wall time
+    bench.stall_s = 0.3
+    bench.start_acquisition()
+    bench.acquire(20)
+    bench.inject_fault("daq-stall")
+    wall0 = time.monotonic()
+    with pytest.raises(DaqTimeoutError, match="daq-stall"):
+        bench.acquire(50, timeout_s=0.1)
+    assert 0.1 <= time.monotonic() - wall0 < 0.25  # the read gave up at its timeout
+    block = bench.acquire(50, timeout_s=1.0)  # waits out the rest of the stall
+    assert 0.3 <= time.monotonic() - wall0 < 0.6
+    assert block.first_index == 20 and bench.lost_samples == 0  # nothing lost
+    bench.clear_fault("daq-stall")
+    assert bench.acquire(10).first_index == 70
+
+
 def test_reads_need_a_running_acquisition() -> None:
     bench = VirtualBench(Scenario())
     with pytest.raises(DaqError, match="start"):
