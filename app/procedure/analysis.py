@@ -148,9 +148,7 @@ def analyze_records(
         fields, means, sigma = refsol.fields, refsol.means, refsol.sigma
         residual = means - (m @ fields + o[:, None])
         figures.reference = ReferencePoints(refsol.labels, fields, means, residual)
-        gates.append(
-            _residual_gate(refsol.record, refsol.counts, fields, means, sigma, g.max_residual_ratio)
-        )
+        gates.append(_residual_gate(fields, means, sigma, g.max_residual_ratio))
     gates.append(_readback_gate(records, g.max_readback_error_a))
     gates.append(_saturation_gate(records, g.saturation_margin))
 
@@ -352,6 +350,16 @@ def analyze_records(
         )
     )
     cal["table"] = table
+    budget = _budget(primary, refsol, records, procedure, cal, figures)
+    if budget is not None:
+        total = budget.total
+        unc["sensitivity_v_per_t"] = _list(total.sensitivity_v_per_t)
+        unc["axis_angles_deg"] = _angles_dict(np.asarray(total.inter_axis_angles_deg))
+        unc["direction_deg"] = _list(total.direction_angles_deg)
+        unc["transfer_matrix_t_per_v"] = _list(total.transfer_matrix_t_per_v)
+        if total.heading_deg is not None:
+            unc["heading_deg"] = float(total.heading_deg)
+        unc["budget"] = budget.to_dict()
     cal["gates"] = gates
     for key in ("bench", "identity"):
         if key in meta:
@@ -475,7 +483,7 @@ def _reference_solution(ref: StepRecord, procedure: Procedure) -> ReferenceSolut
     fields, means, sems = fields[:, keep], means[:, keep], sems[:, keep]
     counts = np.array([ref.states[k].stop - ref.states[k].start for k in keep], dtype=np.float64)
     labels = [labels[k] for k in keep]
-    sigma = _state_sigma(sems)
+    sigma = _state_sigma(ref, sems, counts)
     solver = procedure.reference.solver if procedure.method == "auto" else procedure.method
     is_axes = _is_plus_minus_axes(labels)
     if solver in ("auto", "paper", "coil-separation", "scalar", "ellipsoid"):
@@ -512,11 +520,241 @@ def _paper_primary(refsol: ReferenceSolution, zero_v: np.ndarray | None) -> Prim
     )
 
 
+def _step_states(records: dict[str, StepRecord], step: str, method: str) -> StepRecord:
+    rec = records.get(step)
+    if rec is None or not rec.states:
+        raise CalibrationError(
+            f"method {method!r} needs the {step} step, which was not recorded; run it "
+            f"(--method {method} enables it)."
+        )
+    return rec
+
+
+def _sigma_blocks(cov: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(3, 3) and (3,) 1-sigma of A and o from the (12, 12) covariance of [A | o] row-major."""
+    if cov is None:
+        return None, None
+    sig = np.sqrt(np.clip(np.diag(cov), 0, None)).reshape(3, 4)
+    return sig[:, :3], sig[:, 3]
+
+
+def _rotate_covariance(cov: np.ndarray | None, u: np.ndarray) -> np.ndarray | None:
+    """Covariance of [M U^T | o] from that of [M | o] (row-major), U taken as exact."""
+    if cov is None:
+        return None
+    block = np.eye(4)
+    block[:3, :3] = u
+    t = np.kron(np.eye(3), block)
+    return t @ cov @ t.T
+
+
+def _signed_permutations() -> list[np.ndarray]:
+    """The 24 rotations that map the axes onto the axes: the starts of the frame alignment."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            q = np.zeros((3, 3))
+            q[range(3), perm] = signs
+            if np.linalg.det(q) > 0:
+                out.append(q)
+    return out
+
+
+def _align_to_stage(a: np.ndarray, o: np.ndarray, v: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """Return U that turns a magnitude-only calibration's frame into the lab (stage) frame.
+
+    A scalar or ellipsoid fit knows |B| but not the frame: any rotation U of A fits as well.
+    The stage does know it: in orientation k the sensor sees R_k^T b for one field b. So
+    alternate: b = mean_k R_k U c_k for the calibrated vectors c_k = A (v_k - o), then U by
+    orthogonal Procrustes of c_k onto R_k^T b, until U settles. With mounts beyond turns
+    about z, b and U are both determined (b's horizontal part fixes lab x as it points).
+    The alternation can settle in a wrong local optimum (a half turn away, say), so it starts
+    from each of the 24 axis-to-axis rotations and keeps the best fit.
+    """
+    c = a @ (v - o[:, None])
+    best, best_cost = np.eye(3), math.inf
+    for start in _signed_permutations():
+        u = start
+        for _ in range(200):
+            b = np.mean(np.einsum("kij,jk->ik", rot, u @ c), axis=1)
+            target = np.einsum("kji,j->ik", rot, b)
+            w, _, vt = np.linalg.svd(target @ c.T)
+            new = w @ np.diag([1.0, 1.0, np.sign(np.linalg.det(w @ vt))]) @ vt
+            done = np.allclose(new, u, atol=1e-13)
+            u = new
+            if done:
+                break
+        b = np.mean(np.einsum("kij,jk->ik", rot, u @ c), axis=1)
+        cost = float(np.sum((u @ c - np.einsum("kji,j->ik", rot, b)) ** 2))
+        if cost < best_cost:
+            best, best_cost = u, cost
+    return best
+
+
 def _other_primary(
     method: str, records: dict[str, StepRecord], procedure: Procedure, cal: dict[str, Any]
 ) -> Primary:
-    """Coil separation, scalar or ellipsoid calibration."""
-    raise CalibrationError(f"method {method!r} is not available yet")
+    """Coil separation (orientations step), scalar or ellipsoid (rotations step)."""
+    from calibration.coilsep import separate_coil_errors, stage_rotations
+
+    if method == "coil-separation":
+        rec = _step_states(records, "orientations", method)
+        fields, means, sems = rec.state_means()
+        currents = np.array([s.setpoint_a for s in rec.states]).T
+        # the certificate's constants, as the sequence used them: field / current per axis
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(currents != 0, fields / currents, np.nan)
+        nominal = np.diag(np.nanmedian(ratio, axis=1))
+        rot = stage_rotations([s.angle_deg for s in rec.states], [s.mount for s in rec.states])
+        res = separate_coil_errors(
+            rot,
+            currents,
+            means,
+            nominal_coil_t_per_a=nominal,
+            sigma_v=_state_sigma(rec, sems, _counts(rec)),
+            times_s=_mid_times(rec),
+        )
+        a_sig, o_sig = _sigma_blocks(np.asarray(res.transfer_covariance))
+        coil = res.coil_axes
+        extra = {
+            "coil": {
+                "constant_t_per_a": _list(coil.sensitivity),
+                "constant_sigma_t_per_a": _maybe_list(coil.sensitivity_sigma),
+                "axis_angles_deg": _angles_dict(coil.inter_axis_angles_deg),
+                "nonorthogonality_deg": float(coil.max_non_orthogonality_deg),
+                "ambient_t": _list(res.ambient_t),
+                "ambient_drift_t_per_s": _maybe_list(res.ambient_drift_t_per_s),
+                "gauge": res.gauge,
+                "orientations": int(res.n_orientations),
+            }
+        }
+        return Primary(
+            method,
+            np.asarray(res.transfer_matrix_t_per_v),
+            np.asarray(res.offset_v),
+            np.asarray(res.sensitivity_matrix_v_per_t),
+            np.asarray(res.sensor_covariance),
+            float(res.condition_number),
+            a_sig,
+            o_sig,
+            res.noise_source,
+            extra,
+        )
+
+    from calibration.ellipsoid import ellipsoid_calibration
+    from calibration.scalar import scalar_calibration
+
+    rec = _step_states(records, "rotations", method)
+    total = float(rec.attrs.get("total_field_t", procedure.rotations.total_field_t))
+    if not total > 0:
+        raise CalibrationError(
+            f"the {method} calibration needs |B| at the stage: set [rotations] total_field_t "
+            "from a reference magnetometer (or your site's geomagnetic model) in tesla."
+        )
+    _, means, sems = rec.state_means()
+    sigma = _state_sigma(rec, sems, _counts(rec))
+    if method == "scalar":
+        res = scalar_calibration(means, total, sigma_v=sigma)
+        a0 = np.asarray(res.transfer_matrix_t_per_v)
+        details = {
+            "gains_v_per_t": _list(res.gains_v_per_t),
+            "non_orthogonality_deg": _list(res.non_orthogonality_deg),
+            "frame": res.frame,
+        }
+    else:
+        res = ellipsoid_calibration(means, total, sigma_v=sigma)
+        a0 = np.asarray(res.transfer_matrix)
+        details = {"undetermined": list(res.undetermined)}
+    o = np.asarray(res.offset_v)
+    rot = stage_rotations([s.angle_deg for s in rec.states], [s.mount for s in rec.states])
+    u = _align_to_stage(a0, o, means, rot)
+    a = u @ a0
+    m = np.linalg.inv(a)
+    cov = _rotate_covariance(
+        None if res.sensor_covariance is None else np.asarray(res.sensor_covariance), u
+    )
+    details.update(
+        residual_rms_t=float(res.residual_rms_t if method == "scalar" else res.residual_rms),
+        coverage=res.coverage.to_dict(),
+        frame_alignment="rotated into the lab frame from the stage orientations",
+        total_field_t=total,
+    )
+    tr_sig = None
+    if cov is not None:
+        # first order: dA = -A dM A, with A in the lab frame
+        jac = np.zeros((12, 12))
+        for i in range(3):
+            for j in range(3):
+                dm = np.zeros((3, 3))
+                dm[i, j] = 1.0
+                da = -a @ dm @ a
+                for r in range(3):
+                    jac[4 * r : 4 * r + 3, 4 * i + j] = da[r]
+            jac[4 * i + 3, 4 * i + 3] = 1.0
+        tr_sig = _sigma_blocks(jac @ cov @ jac.T)
+    return Primary(
+        method,
+        a,
+        o,
+        m,
+        cov,
+        float(np.linalg.cond(m)),
+        None if tr_sig is None else tr_sig[0],
+        None if tr_sig is None else tr_sig[1],
+        res.noise_source,
+        {method: details},
+    )
+
+
+def _budget(
+    primary: Primary,
+    refsol: ReferenceSolution | None,
+    records: dict[str, StepRecord],
+    procedure: Procedure,
+    cal: dict[str, Any],
+    figures: Figures,
+) -> Any:
+    """The itemised uncertainty of every figure: noise and the declared systematics."""
+    from calibration.uncertainty import SystematicSpec, uncertainty_budget
+
+    sy = procedure.systematics
+    spec = SystematicSpec(
+        coil_constant_rel=sy.coil_constant_rel,
+        coil_axis_deg=sy.coil_axis_deg,
+        ambient_field_t=sy.ambient_field_t,
+        ambient_drift_t_per_s=sy.ambient_drift_t_per_s,
+        stage_angle_deg=sy.stage_angle_deg,
+        field_magnitude_rel=sy.field_magnitude_rel,
+    )
+    step = {"coil-separation": "orientations", "scalar": "rotations", "ellipsoid": "rotations"}
+    rec = records.get(step.get(primary.method, "reference"))
+    if rec is None or not rec.states:
+        return None
+    duration_s = sum(s.stop - s.start for s in rec.states) / rec.rate_hz
+    kwargs: dict[str, Any] = {}
+    if refsol is not None and primary.method in ("paper", "reversal", "lsq"):
+        keep = [k for k, s in enumerate(refsol.record.states) if not s.label.startswith("zero")]
+        kwargs.update(fields_t=refsol.fields, times_s=_mid_times(refsol.record)[keep])
+    if figures.azimuth is not None:
+        kwargs["earth_field_t"] = figures.azimuth.field_after_t[:, 0]
+    noise = cal.get("noise", {}).get("density_t_per_rthz_at_1hz")
+    if noise is not None:
+        kwargs["noise_density_t_per_rthz"] = np.asarray(noise)
+    try:
+        return uncertainty_budget(
+            primary.m,
+            primary.covariance,
+            spec,
+            reference_field_t=procedure.reference.field_t,
+            duration_s=duration_s,
+            method=primary.method,  # type: ignore[arg-type]
+            **kwargs,
+        )
+    except CalibrationError as exc:
+        cal.setdefault("notes", []).append(f"no uncertainty budget: {exc}")
+        return None
 
 
 def _row(quantity: str, before: str, after: str) -> dict[str, str]:
@@ -531,11 +769,20 @@ def _is_plus_minus_axes(labels: list[str]) -> bool:
     return sorted(labels) == sorted(f"{s}{a}" for a in AXIS_NAMES for s in "+-")
 
 
-def _state_sigma(sems: np.ndarray) -> np.ndarray | None:
-    """Per-state 1-sigma of the means, or None when the states are single rows (CSV)."""
+def _state_sigma(rec: StepRecord, sems: np.ndarray, counts: np.ndarray) -> np.ndarray | None:
+    """Per-state 1-sigma of the means, the quantizer's floor included (None for CSV rows).
+
+    The floor is what averaging cannot remove; counting it here makes every reported
+    uncertainty honest on a coarse DAQ, where it dominates the noise of a mean.
+    """
     if not np.all(np.isfinite(sems)) or not np.all(sems > 0):
         return None
-    return sems
+    floor = quantization_floor_v(rec, sems, counts)
+    return np.sqrt(sems**2 + floor[:, None] ** 2)
+
+
+def _counts(rec: StepRecord) -> np.ndarray:
+    return np.array([s.stop - s.start for s in rec.states], dtype=np.float64)
 
 
 def quantization_floor_v(rec: StepRecord, sems: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -543,18 +790,18 @@ def quantization_floor_v(rec: StepRecord, sems: np.ndarray, counts: np.ndarray) 
 
     With per-sample noise sigma on a quantizer of step q, the mean's error is periodic in the
     input with amplitude (q / pi) exp(-2 pi^2 sigma^2 / q^2) (the first Fourier term); it does
-    not shrink with more samples. q is read off the data (the step between output levels).
+    not shrink with more samples. q is read off the data (the step between output levels), and
+    sigma is the sample scatter less the quantizer's own q^2 / 12 (Sheppard's correction).
     """
     q = sweep.output_quantum_v(rec.raw_v)
-    sigma = np.median(sems * np.sqrt(counts)[None, :], axis=1)
+    scatter = np.median(sems * np.sqrt(counts)[None, :], axis=1)
+    sigma = np.sqrt(np.clip(scatter**2 - q**2 / 12, 0.0, None))
     with np.errstate(divide="ignore", invalid="ignore"):
         floor = q / math.pi * np.exp(-2 * math.pi**2 * sigma**2 / q**2)
     return np.where(q > 0, floor, 0.0)
 
 
 def _residual_gate(
-    rec: StepRecord,
-    counts: np.ndarray,
     fields: np.ndarray,
     means: np.ndarray,
     sigma: np.ndarray | None,
@@ -573,8 +820,7 @@ def _residual_gate(
             limit,
             f"residual rms {np.max(res) * 1e6:.2f} uV; no noise estimate to compare",
         )
-    floor = quantization_floor_v(rec, sigma, counts)
-    noise_v = np.sqrt(np.mean(sigma**2, axis=1) + floor**2)
+    noise_v = np.sqrt(np.mean(sigma**2, axis=1))
     # the rms residual of an N-state fit with 4 parameters is sqrt((N-4)/N) of the noise
     dof_scale = math.sqrt((fields.shape[1] - 4) / fields.shape[1])
     ratio = float(np.max(res / (noise_v * dof_scale)))

@@ -6,7 +6,7 @@ Every key is optional; the defaults below are what ``fluxcal calibrate`` uses wi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -121,21 +121,18 @@ class RotationsStep:
 
 @dataclass(frozen=True)
 class Systematics:
-    """The systematic uncertainties the operator declares (coil certificate, stage)."""
+    """The systematic uncertainties the operator declares (coil certificate, stage), 1-sigma."""
 
-    coil_constant_rel: float = 0.0  # 1-sigma relative error of each coil constant
-    coil_axis_deg: float = 0.0  # 1-sigma error of each coil axis direction
-    ambient_drift_t_per_s: float = 0.0  # residual field drift inside the shield
-    stage_angle_deg: float = 0.0  # 1-sigma error of a stage angle
+    coil_constant_rel: float = 0.0  # relative error of each coil constant
+    coil_axis_deg: float = 0.0  # tilt of each coil axis
+    ambient_field_t: float = 0.0  # residual field inside the shield left in the offsets
+    ambient_drift_t_per_s: float = 0.0  # its drift
+    stage_angle_deg: float = 0.0  # error of a stage angle
+    field_magnitude_rel: float = 0.0  # of the known |B| (scalar, ellipsoid)
 
     def validate(self) -> None:
-        for name in (
-            "coil_constant_rel",
-            "coil_axis_deg",
-            "ambient_drift_t_per_s",
-            "stage_angle_deg",
-        ):
-            _non_negative(name, getattr(self, name))
+        for f in fields(self):
+            _non_negative(f.name, getattr(self, f.name))
 
 
 @dataclass(frozen=True)

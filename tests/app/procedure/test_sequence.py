@@ -52,26 +52,30 @@ def test_full_run_recovers_the_scenario_truth(scenario, tmp_path):
     true_geo = axis_geometry(truth.matrix_v_per_t)
     unc = cal["uncertainty"]
     field_t = SHORT.reference.field_t
-    bias_v = quantization_bias_v(r, cal["table"] and result.records["reference"].attrs["range_v"])
-    # M = (V+ - V-) / (2B) per column: a bias b in each mean moves an entry by <= b / B, so
-    # S_i (a row norm) by <= sqrt(3) b / B and an angle by <= sqrt(6) b / (B S) rad.
-    s = np.asarray(cal["sensitivity_v_per_t"])
-    s_tol = 5 * np.asarray(unc["sensitivity_v_per_t"]) + math.sqrt(3) * bias_v / field_t
-    np.testing.assert_array_less(np.abs(s - true_geo.sensitivity), s_tol)
-    thetas = np.array(list(cal["axis_angles_deg"].values()))
-    th_sigma = np.array(list(unc["axis_angles_deg"].values()))
-    th_tol = 5 * th_sigma + np.degrees(math.sqrt(6) * bias_v / (field_t * s.min()))
-    np.testing.assert_array_less(np.abs(thetas - true_geo.inter_axis_angles_deg), th_tol)
-    # the offsets: reversal's o carries M b_ambient, and the ambient is zero in both scenarios
-    o_tol = 5 * np.asarray(unc["offset_v"]) + bias_v
-    np.testing.assert_array_less(np.abs(np.asarray(cal["offset_v"]) - truth.offset_v), o_tol)
-    # the reported uncertainty is the noise-limited one, not inflated: sigma(S_i) from
-    # sigma_mean sqrt(2) / (2 B) per entry, sigma_mean = noise per sample / sqrt(samples)
+    range_v = result.records["reference"].attrs["range_v"]
+    # The reported 1-sigma counts the noise of each state mean and the bias a quantizer leaves
+    # in it (which does not average down): both derived from the scenario here, independently
+    # of the analysis. M = (V+ - V-) / (2B) per column, so an entry's sigma is
+    # sigma_mean sqrt(2) / (2B), and S_i, a row norm of three such entries, has about that.
     n = SHORT.reference.average_s * truth_rate(r)
     per_sample_v = np.sqrt(truth.input_noise_v**2 + truth.noise_v_per_rthz**2 * truth_rate(r) / 2)
-    expected = per_sample_v / math.sqrt(n) * math.sqrt(2) / (2 * field_t)
+    sigma_mean_v = np.hypot(per_sample_v / math.sqrt(n), quantization_bias_v(r, range_v))
+    expected = sigma_mean_v * math.sqrt(2) / (2 * field_t)
     ratio = np.asarray(unc["sensitivity_v_per_t"]) / expected
-    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio  # quantization adds up to ~sqrt(2)
+    # the floor is an amplitude bound, the noise an rms: between the two lies a factor ~1.4
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+
+    # the truth lies within 5 of the reported sigmas
+    s = np.asarray(cal["sensitivity_v_per_t"])
+    np.testing.assert_array_less(
+        np.abs(s - true_geo.sensitivity), 5 * np.asarray(unc["sensitivity_v_per_t"])
+    )
+    thetas = np.array(list(cal["axis_angles_deg"].values()))
+    th_sigma = np.array(list(unc["axis_angles_deg"].values()))
+    np.testing.assert_array_less(np.abs(thetas - true_geo.inter_axis_angles_deg), 5 * th_sigma)
+    # the offsets: reversal's o carries M b_ambient, and the ambient is zero in both scenarios
+    o_tol = 5 * np.asarray(unc["offset_v"])
+    np.testing.assert_array_less(np.abs(np.asarray(cal["offset_v"]) - truth.offset_v), o_tol)
 
     # after calibration the axes are orthogonal to within the noise
     assert cal["nonorthogonality_deg"]["after"] < 0.01
@@ -258,3 +262,55 @@ def test_each_reference_method_is_reported_by_name(tmp_path):
         assert cal["method"] == method
         # a 24-bit DAQ: noise-limited, so within 5 of the sigmas the method reports
         assert np.all(np.abs(_angle_error_arcsec(r, cal)) < 5 * _sigma_arcsec(cal)), method
+
+
+def test_coil_separation_sees_through_the_coil_errors(tmp_path):
+    from resources import resource_path
+
+    scenario = resource_path("scenarios", "coil-errors.toml")
+    plain = SHORT.with_steps(["reference"])
+    sep = SHORT.with_steps(["reference"]).with_method("coil-separation")
+    r1, r2 = rig(scenario), rig(scenario)
+    e_plain = np.abs(_angle_error_arcsec(r1, run(r1, tmp_path, procedure=plain).calibration))
+    cal = run(r2, tmp_path, procedure=sep).calibration
+    e_sep = np.abs(_angle_error_arcsec(r2, cal))
+    # the coil's axes are 0.05 deg (180 arcsec) off: the reversal inherits it, separation
+    # does not (issue 6: within 10 arcsec), and it measures the coil's own angles
+    assert e_plain.max() > 100
+    assert e_sep.max() < 10
+    assert cal["method"] == "coil-separation"
+    coil_angles = np.array(list(cal["coil"]["axis_angles_deg"].values()))
+    np.testing.assert_allclose(coil_angles, 89.95, atol=0.005)
+    # the paper's method on the same reference data is off by the coil's error too
+    paper = np.array(list(cal["paper_method"]["axis_angles_deg"].values()))
+    truth = axis_geometry(r2.truth.matrix_v_per_t).inter_axis_angles_deg
+    assert np.abs(paper - truth).max() * 3600 > 100
+
+
+@pytest.mark.parametrize("method", ["scalar", "ellipsoid"])
+def test_rotation_only_methods_recover_the_sensor(method, tmp_path):
+    from dataclasses import replace
+
+    r = rig(OTHER_SENSOR)
+    p = SHORT.with_steps(["azimuth"]).with_method(method)
+    # the user enters |B| at the stage (here the scenario's Earth field, as a reference
+    # magnetometer would read it)
+    total = float(np.linalg.norm(r.truth.earth_field_t))
+    p = replace(p, rotations=replace(p.rotations, total_field_t=total, average_s=0.5))
+    cal = run(r, tmp_path, procedure=p).calibration
+    assert cal["method"] == method
+    e = np.abs(_angle_error_arcsec(r, cal))
+    assert np.all(e < 5 * _sigma_arcsec(cal)), (e, _sigma_arcsec(cal))
+    # the frame was aligned to the stage: A itself, not only its shape, matches the truth
+    a = np.asarray(cal["transfer_matrix_t_per_v"])
+    a_true = r.truth.transfer_matrix_t_per_v
+    assert np.max(np.abs(a - a_true)) < 1e-4 * np.max(np.abs(a_true))
+    assert cal["azimuth"]["heading_error_deg"]["after"] < 0.01
+
+
+def test_a_rotation_method_without_the_total_field_says_what_to_enter(tmp_path):
+    r = rig()
+    result = run(r, tmp_path, procedure=SHORT.with_steps([]).with_method("scalar"))
+    assert result.status == "failed"
+    assert "total_field_t" in str(result.error)
+    assert coils_safe(r)
