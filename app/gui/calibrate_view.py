@@ -22,7 +22,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.gui.viewmodels import STEP_TITLES, ProcedureForm, RunProgress
+from app.gui.viewmodels import ProcedureForm, RunProgress, step_title
 from app.procedure.config import STEPS
 
 _STATUS_TEXT = {
@@ -76,7 +76,7 @@ class CalibrateView(QWidget):
         self.step_status: dict[str, QLabel] = {}
         self.step_bars: dict[str, QProgressBar] = {}
         for row, step in enumerate(STEPS):
-            check = QCheckBox(f"{row + 1}. {STEP_TITLES[step]}")
+            check = QCheckBox(f"{row + 1}. {step_title(step)}")
             check.setChecked(True)
             if step == "connect":
                 check.setEnabled(False)  # the self-check always runs
@@ -218,7 +218,7 @@ class CalibrateView(QWidget):
         self.time_left.setText(p.time_left_text())
         cur = p.current()
         if cur is not None:
-            self.current.setText(f"Running: {STEP_TITLES[cur]}")
+            self.current.setText(f"Running: {step_title(cur)}")
 
     def set_message(self, text: str) -> None:
         """Show ``text`` under the progress bar (the run's state)."""

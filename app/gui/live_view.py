@@ -33,6 +33,10 @@ from app.gui.viewmodels import window_stats
 from app.plots import display_unit, display_unit_v, palette, pretty_unit
 
 REDRAW_HZ = 30.0
+SIDE_PANEL_PX = 340
+DISPLAY_POINTS = 1200
+"""Points per curve handed to pyqtgraph: a min and a max for each of 600 columns, more than
+a chart is pixels wide, so the decimation is invisible."""
 STATS_EVERY_S = 0.4
 SPANS_S = (2.0, 5.0, 10.0, 30.0, 60.0)
 RAW_NAMES = ("V1", "V2", "V3")
@@ -89,8 +93,11 @@ class LiveView(QWidget):
             "Calibrated field B = A (V \u2212 o)", color=pal.foreground, size="10pt"
         )
 
-        side = QVBoxLayout()
-        outer.addLayout(side, 0)
+        panel = QWidget()
+        panel.setFixedWidth(SIDE_PANEL_PX)  # changing texts must not re-layout the charts
+        side = QVBoxLayout(panel)
+        side.setContentsMargins(0, 0, 0, 0)
+        outer.addWidget(panel, 0)
         controls = QGroupBox("View")
         form = QFormLayout(controls)
         self.pause_button = QPushButton("Pause  (Space)")
@@ -117,8 +124,9 @@ class LiveView(QWidget):
         self.stats_table.setVerticalHeaderLabels([*RAW_NAMES, *FIELD_NAMES])
         self.stats_table.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
         header = self.stats_table.horizontalHeader()
-        header.setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
-        self.stats_table.setMinimumWidth(330)
+        header.setSectionResizeMode(QHeaderView.ResizeMode.Fixed)
+        header.setDefaultSectionSize(68)
+        header.resizeSection(3, 48)
         self.stats_table.verticalHeader().setDefaultSectionSize(22)
         sv.addWidget(self.stats_table)
         side.addWidget(stats, 1)
@@ -132,15 +140,14 @@ class LiveView(QWidget):
 
     # ------------------------------------------------------------------------- set-up
     def _alloc(self, capacity: int) -> None:
-        self._x = np.zeros(capacity)
-        self._raw = np.zeros((3, capacity))
-        self._field = np.zeros((4, capacity))
+        self._x = np.zeros(DISPLAY_POINTS)
+        self._raw = np.zeros((3, DISPLAY_POINTS))
+        self._field = np.zeros((4, DISPLAY_POINTS))
 
     def _style(self, plot: pg.PlotItem, name: str, bottom: bool) -> None:
         pal = palette("dark")
         plot.showGrid(x=True, y=True, alpha=0.25)
-        plot.setDownsampling(auto=True, mode="peak")
-        plot.setClipToView(True)
+        plot.setDownsampling(auto=False)  # decimate_into already did, once for all curves
         plot.setMenuEnabled(False)
         plot.getViewBox().setMouseEnabled(x=False, y=True)
         plot.enableAutoRange(axis="y", enable=True)
@@ -207,7 +214,7 @@ class LiveView(QWidget):
         self.redraw()
 
     def redraw(self) -> None:
-        """Copy the visible window into the display arrays and update the curves."""
+        """Decimate the visible window into the display arrays and update the curves."""
         if self.paused or not self.isVisible():
             return
         s = self.streams
@@ -215,6 +222,7 @@ class LiveView(QWidget):
             return
         self._last_total = s.raw.total
         t, v = s.raw.window(self.span_s)
+        _, b = s.field.window(self.span_s)
         n = t.size
         self.frames += 1
         if n == 0:
@@ -223,24 +231,21 @@ class LiveView(QWidget):
             return
         self._stats_age += 1.0 / REDRAW_HZ
         if self._stats_age >= STATS_EVERY_S:
-            self._choose_units(v, s.field.window(self.span_s)[1])
-        x = self._x[:n]
-        np.subtract(t, t[-1], out=x)
-        raw_scale = self._units["raw"][1]
-        np.multiply(v, raw_scale, out=self._raw[:, :n])
+            self._choose_units(v, b)
+        m = decimate_into(t, v, self._x, self._raw, self._units["raw"][1])
+        x = self._x[:m]
         for i, c in enumerate(self.raw_curves):
-            c.setData(x, self._raw[i, :n])
-        _, b = s.field.window(self.span_s)
+            c.setData(x, self._raw[i, :m])
         if s.live.calibrated and b.shape[1] == n:
-            np.multiply(b, self._units["field"][1], out=self._field[:, :n])
+            decimate_into(t, b, self._x, self._field, self._units["field"][1])
             for i, c in enumerate(self.field_curves):
-                c.setData(x, self._field[i, :n])
+                c.setData(x, self._field[i, :m])
         else:
             for c in self.field_curves:
                 c.setData([], [])
         if self._stats_age >= STATS_EVERY_S:
             self._stats_age = 0.0
-            self._update_stats(n)
+            self._update_stats(v, b if s.live.calibrated else None)
 
     def _choose_units(self, v: np.ndarray, b: np.ndarray) -> None:
         rs, ru = display_unit_v(v)
@@ -254,12 +259,14 @@ class LiveView(QWidget):
             for p, name in zip(self.field_plots, FIELD_NAMES, strict=True):
                 p.setLabel("left", f"{name} ({pretty_unit(fu)})")
 
-    def _update_stats(self, n: int) -> None:
+    def _update_stats(self, v: np.ndarray, b: np.ndarray | None) -> None:
+        """Show mean, std and peak-peak of every sample in the window (not the decimated)."""
         ru = pretty_unit(self._units["raw"][0])
         fu = pretty_unit(self._units["field"][0])
-        rows = window_stats(RAW_NAMES, self._raw[:, :n])
-        if self.streams.live.calibrated:
-            rows += window_stats(FIELD_NAMES, self._field[:, :n])
+        n = v.shape[1]
+        rows = window_stats(RAW_NAMES, v * self._units["raw"][1])
+        if b is not None:
+            rows += window_stats(FIELD_NAMES, b * self._units["field"][1])
         units = [ru] * 3 + [fu] * 4
         for r in range(self.stats_table.rowCount()):
             if r < len(rows):
@@ -283,3 +290,36 @@ def _num(x: float) -> str:
     if not math.isfinite(x):
         return "-"
     return f"{x:.5g}"
+
+
+def decimate_into(
+    t: np.ndarray, data: np.ndarray, x_out: np.ndarray, y_out: np.ndarray, scale: float
+) -> int:
+    """Write a min/max decimation of (C, n) ``data`` over time ``t`` (s) into the buffers.
+
+    ``x_out`` gets the time relative to the newest sample; ``y_out`` (C, >= len(x_out)) the
+    data times ``scale``. Each bin of consecutive samples contributes its minimum and its
+    maximum, so every peak stays visible. Bins are aligned to the newest sample; up to one
+    bin's worth of the oldest samples may be left out. Returns the number of points written.
+    """
+    n = t.size
+    cap = x_out.size
+    if n <= cap:
+        np.subtract(t, t[-1], out=x_out[:n])
+        np.multiply(data, scale, out=y_out[:, :n])
+        return n
+    bins = cap // 2
+    k = -(-n // bins)  # samples per bin, rounded up
+    used = (n // k) * k
+    bins = used // k
+    seg = data[:, n - used :].reshape(data.shape[0], bins, k)
+    ts = t[n - used :].reshape(bins, k)
+    y = y_out[:, : 2 * bins].reshape(data.shape[0], bins, 2)
+    np.min(seg, axis=2, out=y[:, :, 0])
+    np.max(seg, axis=2, out=y[:, :, 1])
+    y *= scale
+    xb = x_out[: 2 * bins].reshape(bins, 2)
+    xb[:, 0] = ts[:, 0]
+    xb[:, 1] = ts[:, -1]
+    xb -= t[-1]
+    return 2 * bins

@@ -106,6 +106,7 @@ def save_screenshots(window: MainWindow, folder: Path) -> list[Path]:
     if window.width() < MIN_SIZE[0] or window.height() < MIN_SIZE[1]:
         window.resize(max(window.width(), MIN_SIZE[0]), max(window.height(), MIN_SIZE[1]))
     app = QApplication.instance()
+    window.results_view.wait_for_plots()
     current = window.tabs.currentIndex()
     paths = []
     for k, name in enumerate(TABS):

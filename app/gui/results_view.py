@@ -7,10 +7,11 @@ drawn by ``app.plots`` (the same builders as the report) from the run's ``Figure
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import pyqtgraph as pg
-from PySide6.QtCore import Qt
+from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtGui import QColor, QFont
 from PySide6.QtWidgets import (
     QAbstractItemView,
@@ -31,18 +32,25 @@ from PySide6.QtWidgets import (
 
 from app import plots
 from app.gui.viewmodels import ResultsModel
-from app.procedure.figures import Figures
+from app.procedure.figures import Figures, SweepCurve
 
+PLOT_JOB_GAP_MS = 20
 PLOT_TABS = ("Sweep and reference", "Noise", "Azimuth (Fig. 3)", "Heading error")
 
 
 class ResultsView(QWidget):
     """Tables on the left, plot tabs on the right."""
 
+    plots_done = Signal()  # every plot of the latest results is drawn
+
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.calibration: dict[str, Any] | None = None
         self.figures: Figures | None = None
+        self.building = False
+        self._generation = 0
+        self._jobs: list[tuple[str, int, int, Callable[..., None], Any]] = []
+        self._empty_tabs: set[str] = set()
         outer = QVBoxLayout(self)
         outer.setContentsMargins(4, 4, 4, 4)
         self.stack = QStackedWidget()
@@ -155,33 +163,96 @@ class ResultsView(QWidget):
             f = item.font()
             f.setBold(True)
             item.setFont(f)
+        self.building = True
         self._draw_plots(calibration, figures)
 
     def _draw_plots(self, calibration: dict[str, Any], figures: Figures | None) -> None:
+        """Queue one job per plot; they run one per event-loop turn (current tab first), so
+        building the plots (half a second in all) never freezes the window."""
+        self._generation += 1
         for w in self.plot_widgets.values():
             w.clear()
+        self._jobs = []
         if figures is None:
             for name, w in self.plot_widgets.items():
                 w.addLabel(f"{name}: no plot data (only calibration.json was loaded)")
+            self._finish_plots()
             return
-        theme = "dark"
-        builders: dict[str, Callable[[pg.GraphicsLayout], bool]] = {
-            "Sweep and reference": lambda lay: _sweeps(lay, figures),
-            "Noise": lambda lay: _noise(lay, figures, calibration),
-            "Azimuth (Fig. 3)": lambda lay: (
-                bool(plots.build_azimuth_layout(lay, figures.azimuth, theme))
-                if figures.azimuth is not None
-                else False
-            ),
-            "Heading error": lambda lay: _single(lay, plots.plot_heading_error, figures.azimuth),
-        }
-        for name, build in builders.items():
-            layout = self.plot_widgets[name].ci
-            if not build(layout):
-                layout.addLabel(f"{name}: this step did not run", color="#bbbbbb")
-            _compact_titles(layout)
-            view = self.plot_widgets[name]
-            view.setRange(view.range, padding=0, disableAutoPixel=False)  # re-fit the grid
+        at_1hz = calibration.get("noise", {}).get("density_t_per_rthz_at_1hz")
+
+        def noise(plot: pg.PlotItem, data: Any, theme: plots.Theme) -> None:
+            plots.plot_noise(plot, data, theme, at_1hz)
+
+        sweep_tab, noise_tab, az_tab, heading_tab = PLOT_TABS
+        jobs: list[tuple[str, int, int, Callable[..., None], Any]] = []
+        for k, curve in enumerate(figures.sweep[:3]):
+            jobs.append((sweep_tab, k // 2, k % 2, plots.plot_sweep, _thinned(curve)))
+        if figures.reference is not None:
+            jobs.append((sweep_tab, 1, 1, plots.plot_reference_residuals, figures.reference))
+        if figures.noise is not None:
+            jobs.append((noise_tab, 0, 0, noise, figures.noise))
+        if figures.azimuth is not None:
+            for k, build in enumerate(
+                (
+                    plots.plot_azimuth_outputs,
+                    plots.plot_azimuth_outputs_polar,
+                    plots.plot_azimuth_field,
+                    plots.plot_azimuth_field_polar,
+                )
+            ):  # the paper's Fig. 3 a-d, as plots.build_azimuth_layout arranges them
+                jobs.append((az_tab, k // 2, k % 2, build, figures.azimuth))
+            jobs.append((heading_tab, 0, 0, plots.plot_heading_error, figures.azimuth))
+        current = PLOT_TABS[self.plot_tabs.currentIndex()]
+        jobs.sort(key=lambda j: j[0] != current)  # stable: the visible tab first
+        self._jobs = jobs
+        self._empty_tabs = {t for t in PLOT_TABS if not any(j[0] == t for j in jobs)}
+        gen = self._generation
+        QTimer.singleShot(0, lambda: self._run_plot_job(gen))
+
+    def _run_plot_job(self, generation: int) -> None:
+        if generation != self._generation:
+            return  # newer results replaced these
+        if not self._jobs:
+            for name in self._empty_tabs:
+                self.plot_widgets[name].ci.addLabel(
+                    f"{name}: this step did not run", color="#bbbbbb"
+                )
+            self._finish_plots()
+            return
+        tab, row, col, build, data = self._jobs.pop(0)
+        view = self.plot_widgets[tab]
+        plot = view.ci.addPlot(row=row, col=col)
+        build(plot, data, "dark")
+        _compact_titles(view.ci)
+        view.setRange(view.range, padding=0, disableAutoPixel=False)  # re-fit the grid
+        # a pause between plots lets paints and other timers through (0 ms would not)
+        QTimer.singleShot(PLOT_JOB_GAP_MS, lambda: self._run_plot_job(generation))
+
+    def _finish_plots(self) -> None:
+        self.building = False
+        self.plots_done.emit()
+
+    def wait_for_plots(self, timeout_s: float = 10.0) -> None:
+        """Process events until every plot is built (screenshots and tests)."""
+        from PySide6.QtCore import QDeadlineTimer
+        from PySide6.QtWidgets import QApplication
+
+        deadline = QDeadlineTimer(round(timeout_s * 1000))
+        while self.building and not deadline.hasExpired():
+            QApplication.processEvents()
+
+
+SWEEP_POINTS = 500
+"""Sweep samples drawn per axis on screen: the dots form the same line as the report's 2000,
+and a scatter of 2000 points costs a tenth of a second to build."""
+
+
+def _thinned(curve: SweepCurve, max_points: int = SWEEP_POINTS) -> SweepCurve:
+    """Return ``curve`` with every k-th sample, at most ``max_points`` (fits unchanged)."""
+    k = -(-curve.field_t.size // max_points)
+    if k <= 1:
+        return curve
+    return replace(curve, field_t=curve.field_t[::k], output_v=curve.output_v[:, ::k])
 
 
 TITLE_SIZE = "9pt"
@@ -195,33 +266,6 @@ def _compact_titles(layout: pg.GraphicsLayout, size: str = TITLE_SIZE) -> None:
             item.titleLabel.setText(item.titleLabel.text, size=size)
             item.layout.activate()  # now, not at the next event: the grid is re-fitted next
     layout.layout.activate()
-
-
-def _sweeps(layout: pg.GraphicsLayout, figures: Figures) -> bool:
-    """Draw the sweep axes and the reference residuals in a 2 x 2 grid."""
-    if not figures.sweep and figures.reference is None:
-        return False
-    for k, curve in enumerate(figures.sweep[:3]):
-        plots.plot_sweep(layout.addPlot(row=k // 2, col=k % 2), curve, "dark")
-    if figures.reference is not None:
-        plots.plot_reference_residuals(layout.addPlot(row=1, col=1), figures.reference, "dark")
-    return True
-
-
-def _noise(layout: pg.GraphicsLayout, figures: Figures, calibration: dict[str, Any]) -> bool:
-    if figures.noise is None:
-        return False
-    plot = layout.addPlot()
-    at_1hz = calibration.get("noise", {}).get("density_t_per_rthz_at_1hz")
-    plots.plot_noise(plot, figures.noise, "dark", at_1hz)
-    return True
-
-
-def _single(layout: pg.GraphicsLayout, build: Callable[..., None], data: Any) -> bool:
-    if data is None:
-        return False
-    build(layout.addPlot(), data, "dark")
-    return True
 
 
 def _theta(name: str) -> str:

@@ -44,13 +44,21 @@ SPEEDS: tuple[tuple[str, float | None], ...] = (
 """Speed choices of the simulated bench: (label, bench seconds per wall second; None = as fast
 as the CPU allows)."""
 
-STEP_TITLES = {
+_STEP_TITLES = {
     "connect": "Connect and self-check",
     "reference": "Reference fields (+/-B per axis)",
+    "orientations": "Reference fields in several orientations",
     "sweep": "Sensitivity sweep (sine)",
     "noise": "Noise capture (coils off)",
+    "rotations": "Rotations in the Earth's field",
     "azimuth": "Azimuth response (Earth's field)",
 }
+
+
+def step_title(step: str) -> str:
+    """Return the checklist title of a procedure step."""
+    return _STEP_TITLES.get(step, step.replace("_", " ").capitalize())
+
 
 # ------------------------------------------------------------------------------- text
 
@@ -88,7 +96,9 @@ class ProcedureForm:
     """The Calibrate tab's settings, in the units a person types (uT, s, Hz, deg)."""
 
     sensor_id: str = "fluxgate"
-    steps: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(STEPS, True))
+    steps: dict[str, bool] = field(
+        default_factory=lambda: {s: bool(getattr(Procedure(), s).enabled) for s in STEPS}
+    )
     reference_field_ut: float = 50.0
     reference_settle_s: float = 1.0
     reference_average_s: float = 1.0

@@ -156,6 +156,7 @@ class MainWindow(QMainWindow):
         bar.addAction(self.abort_action)
         self.run_label = QLabel("")
         self.run_label.setContentsMargins(12, 0, 12, 0)
+        self.run_label.setFixedWidth(420)  # a changing text must not re-layout the window
         bar.addWidget(self.run_label)
         spacer = QWidget()
         spacer.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Preferred)
@@ -265,7 +266,7 @@ class MainWindow(QMainWindow):
 
         self.state_label = QLabel("Not connected")
         self.coil_label = QLabel("Coils: -")
-        self.coil_label.setMinimumWidth(260)
+        self.coil_label.setFixedWidth(300)
         self.identity_label = QLabel("")
         self.identity_label.setMaximumWidth(560)
         self.statusBar().addWidget(self.state_label, 1)

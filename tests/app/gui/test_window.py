@@ -141,6 +141,8 @@ def test_a_calibration_through_the_widgets_shows_what_calibration_json_says(
     assert [g[0] for g in gates] == [g["name"] for g in cal["gates"]]
     assert [g[1] == "pass" for g in gates] == [g["passed"] for g in cal["gates"]]
     assert ResultsModel(cal).verdict().lower() in rv.verdict.text().lower()
+    rv.wait_for_plots()  # drawn one per event-loop turn after the run
+    assert not rv.building
     for name, widget in rv.plot_widgets.items():
         plots = [i for i in widget.ci.items if hasattr(i, "listDataItems")]
         assert plots, f"the {name} tab has no plot"
@@ -314,6 +316,8 @@ def test_a_saved_session_reopens_with_the_same_results(
     assert _texts(rv.table) == [[r["quantity"], r["before"], r["after"]] for r in cal["table"]]
     assert [r[1] for r in _texts(rv.angles)] == [v for _, v in ResultsModel(cal).angle_rows()]
     assert rv.figures is not None and rv.figures.azimuth is not None
+    rv.wait_for_plots()
+    assert all(w.ci.items for w in rv.plot_widgets.values())
     assert window.export_view.calibration == cal
     # and it can be saved elsewhere and read again
     copy = tmp_path / "copy.h5"
