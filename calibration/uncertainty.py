@@ -109,9 +109,9 @@ class SystematicSpec(JsonResult):
     Attributes:
         coil_constant_rel: relative error of each coil constant (the certificate's), e.g. 1e-3.
         coil_axis_deg: tilt of each coil axis in each perpendicular direction, degrees.
-        ambient_field_t: residual ambient field per lab component left in the offsets, tesla.
         ambient_drift_t_per_s: drift rate of the ambient field per lab component, T/s.
         stage_angle_deg: error of each stage angle (and re-mount about z), degrees.
+        ambient_field_t: residual ambient field per lab component left in the offsets, tesla.
         field_magnitude_rel: relative error of the known |B| (scalar, ellipsoid).
     """
 
@@ -119,9 +119,9 @@ class SystematicSpec(JsonResult):
 
     coil_constant_rel: float = 0.0
     coil_axis_deg: float = 0.0
-    ambient_field_t: float = 0.0
     ambient_drift_t_per_s: float = 0.0
     stage_angle_deg: float = 0.0
+    ambient_field_t: float = 0.0
     field_magnitude_rel: float = 0.0
 
     def __post_init__(self) -> None:
@@ -357,7 +357,8 @@ def uncertainty_budget(
         fields_t, times_s: (3, K) applied fields and (K,) times of the states, for the drift term
             (else the method's default sequence).
         earth_field_t: (3,) the field of the heading check in the lab frame at stage 0 (its
-            horizontal magnitude and vertical component matter); None: no heading figure.
+            horizontal magnitude and vertical component matter), in the field unit of M (for
+            a normalised ellipsoid calibration, |B| = 1); None: no heading figure.
         noise_density_t_per_rthz: (3,) or one number, for ``noise_limit_angle_deg``.
         stage_angle_jacobian: (12, G) d[M | o] per radian of each orientation's angle error
             (``CoilSeparationResult.stage_angle_jacobian``).
