@@ -30,8 +30,9 @@ Propagation. Every term is a perturbation ``d[M | o]`` of the 12 parameters (row
   times on ``[B; 1]`` (exact for the paper's method with its zero-field state, the reversal and
   least squares). Without ``fields_t`` and ``times_s`` the states are taken as the method's
   default sequence spread evenly over ``duration_s``: the paper's (0, +x, +y, +z) and the
-  reversal's (+x, -x, +y, -y, +z, -z) otherwise, at ``reference_field_t``. Other methods pass
-  their own ``drift_jacobian``.
+  reversal's (+x, -x, +y, -y, +z, -z) otherwise, at ``reference_field_t``. Coil separation
+  passes its result's ``drift_jacobian`` (zero when it fitted the drift); the scalar and
+  ellipsoid methods see only |B|, so for them a drift belongs in ``field_magnitude_rel``.
 - ``stage_angle`` (``stage_angle_deg``, 1-sigma per step): the heading verification compares the
   heading with the stage angle, so an angle error adds to the heading deviation directly; with
   coil separation a wrong orientation also moves M (``stage_angle_jacobian`` of the result).
@@ -367,7 +368,8 @@ def uncertainty_budget(
 
     Raises:
         ShapeError, NonFiniteError: bad arrays. CalibrationError: a non-positive field or
-            duration, or a declared systematic this method needs a Jacobian for and none given.
+            duration, or a declared stage angle or drift error with method "coil-separation"
+            and no ``stage_angle_jacobian`` / ``drift_jacobian`` (pass the result's).
     """
     m = as_array(m_v_per_t, "m_v_per_t", (3, 3))
     require_finite(m, "m_v_per_t")
@@ -490,16 +492,17 @@ def uncertainty_budget(
             require_finite(f_t, "fields_t", ("lab x", "lab y", "lab z"))
             require_finite(t_s, "times_s")
         ambient_drift = terms_of(_drift_columns(m, f_t, t_s, dr))
-    else:
+    elif method == "coil-separation":
         raise CalibrationError(
-            f"ambient_drift_t_per_s = {dr:g} T/s is declared but the {method} method needs a "
-            "drift_jacobian: "
-            + (
-                "pass CoilSeparationResult.drift_jacobian (give the state times to "
-                "separate_coil_errors)"
-                if method == "coil-separation"
-                else "fold the drift into field_magnitude_rel instead"
-            )
+            f"ambient_drift_t_per_s = {dr:g} T/s is declared but coil separation needs the "
+            "drift_jacobian of its result (CoilSeparationResult.drift_jacobian; give the state "
+            "times to separate_coil_errors, which then fits the drift)"
+        )
+    else:
+        ambient_drift = terms_of(np.zeros((12, 0)))
+        notes.append(
+            f"ambient_drift: not propagated by the {method} method, which sees only |B|: fold "
+            "the drift of |B| over the rotations into field_magnitude_rel"
         )
 
     # stage angle

@@ -414,8 +414,9 @@ def test_scalar_and_ellipsoid_budgets_have_only_the_magnitude_scale() -> None:
         )
         np.testing.assert_allclose(b.field_magnitude.inter_axis_angles_deg, 0.0, atol=1e-12)
         assert any("field_magnitude_rel" in n for n in b.notes)
-        with pytest.raises(CalibrationError, match="fold the drift"):
-            budget(SystematicSpec(ambient_drift_t_per_s=1e-11), method=method)
+        drift = budget(SystematicSpec(ambient_drift_t_per_s=1e-11), method=method)
+        np.testing.assert_allclose(flat(drift.ambient_drift), 0.0, atol=0)
+        assert any("fold the drift" in n for n in drift.notes)
     # For the coil methods the magnitude term does not exist.
     np.testing.assert_allclose(flat(budget(spec).field_magnitude), 0.0, atol=0)
 
