@@ -8,6 +8,7 @@ from PySide6.QtCore import Qt, Signal
 from PySide6.QtGui import QFont
 from PySide6.QtWidgets import (
     QCheckBox,
+    QComboBox,
     QDoubleSpinBox,
     QFileDialog,
     QFormLayout,
@@ -22,7 +23,13 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.gui.viewmodels import ProcedureForm, RunProgress, step_title
+from app.gui.viewmodels import (
+    ProcedureForm,
+    RunProgress,
+    method_choices,
+    step_title,
+    steps_for_method,
+)
 from app.procedure.config import STEPS
 
 _STATUS_TEXT = {
@@ -153,6 +160,12 @@ class CalibrateView(QWidget):
         self.sensor_id = QLineEdit()
         self.sensor_id.setMaxLength(200)
         form.addRow("Sensor id", self.sensor_id)
+        self.method = QComboBox()
+        for key, title in method_choices():
+            self.method.addItem(title, key)
+        self.method.setToolTip("How the transfer matrix is found; it ticks the steps it needs.")
+        self.method.currentIndexChanged.connect(self._method_changed)
+        form.addRow("Method", self.method)
         self.spins: dict[str, QDoubleSpinBox] = {}
         for name, label, suffix, lo, hi, decimals, step in _FIELDS:
             spin = QDoubleSpinBox()
@@ -182,7 +195,7 @@ class CalibrateView(QWidget):
     # ------------------------------------------------------------------------- form
     def form(self) -> ProcedureForm:
         """Return the settings as typed."""
-        f = ProcedureForm(sensor_id=self.sensor_id.text())
+        f = ProcedureForm(sensor_id=self.sensor_id.text(), method=str(self.method.currentData()))
         for name, spin in self.spins.items():
             setattr(f, name, float(spin.value()))
         f.steps = {s: self.step_checks[s].isChecked() for s in STEPS}
@@ -191,6 +204,10 @@ class CalibrateView(QWidget):
     def set_form(self, f: ProcedureForm) -> None:
         """Show the settings of ``f``."""
         self.sensor_id.setText(f.sensor_id)
+        idx = self.method.findData(f.method)
+        self.method.blockSignals(True)  # showing a form must not tick steps by itself
+        self.method.setCurrentIndex(max(idx, 0))
+        self.method.blockSignals(False)
         for name, spin in self.spins.items():
             spin.setValue(float(getattr(f, name)))
         for s in STEPS:
@@ -223,6 +240,11 @@ class CalibrateView(QWidget):
     def set_message(self, text: str) -> None:
         """Show ``text`` under the progress bar (the run's state)."""
         self.current.setText(text)
+
+    def _method_changed(self) -> None:
+        for step in steps_for_method(str(self.method.currentData())):
+            if step in self.step_checks:
+                self.step_checks[step].setChecked(True)
 
     def _browse_out(self) -> None:
         path = QFileDialog.getExistingDirectory(self, "Runs folder", self.out_dir.text())

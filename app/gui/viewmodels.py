@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.procedure.config import STEPS, Procedure
+from app.procedure.config import METHOD_STEPS, METHODS, STEPS, Procedure
 from calibration.errors import CalibrationError
 from instruments.errors import (
     CoilLimitError,
@@ -53,6 +53,32 @@ _STEP_TITLES = {
     "rotations": "Rotations in the Earth's field",
     "azimuth": "Azimuth response (Earth's field)",
 }
+
+
+_METHOD_TITLES = {
+    "auto": "auto: +/-B per axis, reversal solve",
+    "paper": "paper: three-field method (eq. 2-4)",
+    "reversal": "reversal of +/-B per axis",
+    "lsq": "least squares over all reference fields",
+    "coil-separation": "coil separation (several orientations)",
+    "scalar": "scalar: |B| constant over rotations",
+    "ellipsoid": "ellipsoid fit over rotations",
+}
+
+
+def method_title(method: str) -> str:
+    """Return the settings' title of a calibration method."""
+    return _METHOD_TITLES.get(method, method)
+
+
+def method_choices() -> list[tuple[str, str]]:
+    """Return (method, title) for every method the procedure knows."""
+    return [(m, method_title(m)) for m in METHODS]
+
+
+def steps_for_method(method: str) -> tuple[str, ...]:
+    """Return the steps ``method`` needs (connect always runs)."""
+    return tuple(METHOD_STEPS.get(method, ()))
 
 
 def step_title(step: str) -> str:
@@ -96,6 +122,7 @@ class ProcedureForm:
     """The Calibrate tab's settings, in the units a person types (uT, s, Hz, deg)."""
 
     sensor_id: str = "fluxgate"
+    method: str = "auto"
     steps: dict[str, bool] = field(
         default_factory=lambda: {s: bool(getattr(Procedure(), s).enabled) for s in STEPS}
     )
@@ -115,6 +142,7 @@ class ProcedureForm:
         """Return the form showing procedure ``p``."""
         return cls(
             sensor_id=p.sensor_id,
+            method=str(p.method),
             steps={s: bool(getattr(p, s).enabled) for s in STEPS},
             reference_field_ut=p.reference.field_t * 1e6,
             reference_settle_s=p.reference.settle_s,
@@ -132,43 +160,41 @@ class ProcedureForm:
         """Return ``base`` (default: the defaults) with this form's values, validated.
 
         Raises:
-            ConfigError: a value is out of range; the message names the setting.
+            ConfigError: a value is out of range or the method lacks a step it needs; the
+                message names the setting.
         """
         p = base or Procedure()
-        steps = {s: bool(self.steps.get(s, True)) for s in STEPS}
-        steps["connect"] = True  # the self-check always runs
         out = replace(
             p,
             sensor_id=self.sensor_id.strip() or "fluxgate",
-            connect=replace(p.connect, enabled=True),
             reference=replace(
                 p.reference,
-                enabled=steps["reference"],
                 field_t=self.reference_field_ut * 1e-6,
                 settle_s=self.reference_settle_s,
                 average_s=self.reference_average_s,
             ),
             sweep=replace(
                 p.sweep,
-                enabled=steps["sweep"],
                 amplitude_t=self.sweep_amplitude_ut * 1e-6,
                 periods=self.sweep_periods,
                 frequency_hz=self.sweep_frequency_hz,
             ),
-            noise=replace(p.noise, enabled=steps["noise"], duration_s=self.noise_duration_s),
+            noise=replace(p.noise, duration_s=self.noise_duration_s),
             azimuth=replace(
                 p.azimuth,
-                enabled=steps["azimuth"],
                 step_deg=self.azimuth_step_deg,
                 settle_s=self.azimuth_settle_s,
                 average_s=self.azimuth_average_s,
             ),
         )
-        if not steps["reference"]:
-            raise ConfigError(
-                "the reference step is off, but it is the one that finds the transfer matrix; "
-                "tick 'Reference fields'."
-            )
+        enabled = {s: bool(self.steps.get(s, getattr(p, s).enabled)) for s in STEPS}
+        enabled["connect"] = True  # the self-check always runs
+        out = replace(out, **{s: replace(getattr(out, s), enabled=enabled[s]) for s in STEPS})
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown method {self.method!r}; the methods are {METHODS}.")
+        out = replace(out, method=self.method)  # type: ignore[arg-type]
+        if not any(enabled[s] for s in STEPS if s != "connect"):
+            raise ConfigError("no step is ticked besides the self-check; tick the steps to run.")
         out.validate()
         for s in STEPS:
             getattr(out, s).validate()
@@ -195,6 +221,8 @@ class ProcedureForm:
             except (TypeError, ValueError):
                 continue
             if isinstance(value, float) and not math.isfinite(value):
+                continue
+            if name == "method" and value not in METHODS:
                 continue
             setattr(form, name, value)
         for s in STEPS:

@@ -41,6 +41,7 @@ from app.procedure.sequence import EARTH_FIELD_BOUND_T, Sequence
 from app.procedure.session import SessionWriter
 from instruments.bench import Bench, open_bench, resolve_bench
 from instruments.errors import DaqOverflowError, InstrumentError
+from instruments.guardian import coil_guardian
 
 Array = npt.NDArray[np.float64]
 
@@ -304,21 +305,31 @@ class BenchWorker(QObject):
         calibration = None
         analysis = None
         text = None
+        sequence_safe = True
         try:
             out.mkdir(parents=True, exist_ok=True)
             meta = session_meta(request.procedure, bench.meta())
-            with SessionWriter(session_path, meta) as session:
+            # as fluxcal calibrate: a guardian process switches the coils off should this
+            # process die in the middle of the run (a real coil supply only)
+            with (
+                coil_guardian(bench.config, out / "guardian.log"),
+                SessionWriter(session_path, meta) as session,
+            ):
                 result = Sequence(
                     bench, request.procedure, session, on_event=self._on_event, abort=self._abort
                 ).run()
             status, error = result.status, result.error
+            sequence_safe = result.coils_safe
             analysis = result.analysis
             calibration = result.calibration
+            if status == "complete" and session.error is not None:
+                # the run was whole, but the session file could not be finished
+                status, error = "failed", session.error
         except Exception as exc:  # noqa: BLE001 - reported to the operator below
             error = exc
         finally:
             self._flush(force=True)
-        coils_safe = self._make_safe(bench)
+        coils_safe = self._make_safe(bench) and sequence_safe
         if analysis is not None and status == "complete":
             try:
                 self.log.emit("info", f"writing calibration.json, report.html, firmware/ to {out}")

@@ -21,10 +21,12 @@ from app.gui.viewmodels import (
     compass_point,
     exit_code,
     format_duration,
+    method_title,
+    steps_for_method,
     what_to_check,
     window_stats,
 )
-from app.procedure.config import Procedure
+from app.procedure.config import STEPS, Procedure
 from calibration.errors import IllConditionedError
 from instruments.errors import (
     CoilLimitError,
@@ -56,8 +58,27 @@ def test_form_refuses_settings_the_procedure_refuses() -> None:
         form.to_procedure()
     form = ProcedureForm()
     form.steps["reference"] = False
-    with pytest.raises(ConfigError, match="Reference fields"):
+    with pytest.raises(ConfigError, match="method 'auto' needs the reference step"):
         form.to_procedure()
+    form = ProcedureForm(steps=dict.fromkeys(STEPS, False))
+    with pytest.raises(ConfigError, match="no step is ticked"):
+        form.to_procedure()
+    with pytest.raises(ConfigError, match="unknown method"):
+        ProcedureForm(method="magic").to_procedure()
+
+
+def test_form_carries_the_method_and_every_step() -> None:
+    form = ProcedureForm.from_procedure(Procedure())
+    assert form.method == "auto"
+    assert set(form.steps) == set(STEPS)
+    assert form.steps["rotations"] is Procedure().rotations.enabled  # off by default
+    form.method = "scalar"
+    for step in steps_for_method("scalar"):
+        form.steps[step] = True
+    out = form.to_procedure()
+    assert out.method == "scalar" and out.rotations.enabled
+    assert ProcedureForm.from_settings({"method": "magic"}).method == "auto"
+    assert method_title("paper").startswith("paper")
 
 
 def test_form_settings_round_trip_through_ini_strings() -> None:
