@@ -25,6 +25,7 @@ from app.procedure.session import SessionWriter, read_session
 from app.version import software_version
 from instruments.bench import open_bench, resolve_bench
 from instruments.errors import ConfigError, OperatorAbort
+from instruments.guardian import coil_guardian
 
 EXIT_OK, EXIT_USAGE, EXIT_INSTRUMENT, EXIT_GATE, EXIT_ABORTED = 0, 2, 3, 4, 130
 
@@ -126,7 +127,11 @@ def calibrate(
     out.mkdir(parents=True, exist_ok=True)
     abort = threading.Event()
     printer = ConsolePrinter(quiet)
-    with open_bench(config, scenario=scenario, speed=speed, prompt=console_prompt) as b:
+    # the guardian switches the coils off should this process die without its finally blocks
+    with (
+        coil_guardian(config, out / "guardian.log"),
+        open_bench(config, scenario=scenario, speed=speed, prompt=console_prompt) as b,
+    ):
         with SessionWriter(out / "session.h5", session_meta(proc, b.meta())) as session:
             with abort_on_signals(abort):
                 result = Sequence(b, proc, session, on_event=printer, abort=abort).run()
