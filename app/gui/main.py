@@ -21,12 +21,21 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from PySide6.QtCore import QEventLoop, QObject, QSettings, QTimer
+from PySide6.QtCore import (
+    QEventLoop,
+    QMessageLogContext,
+    QObject,
+    QSettings,
+    QTimer,
+    QtMsgType,
+    qInstallMessageHandler,
+)
 from PySide6.QtWidgets import QApplication
 
 from app.gui.window import MIN_SIZE, TABS, MainWindow
 from app.gui.workers import BenchInfo, ConnectRequest, RunOutcome
 from app.procedure.config import load_procedure
+from instruments.errors import ConfigError
 
 SETTLE_AFTER_RUN_MS = 1500
 """Live monitoring after the run before the screenshots, so the charts and compass have data."""
@@ -127,15 +136,42 @@ def save_screenshots(window: MainWindow, folder: Path) -> list[Path]:
     return paths
 
 
-def _ensure_platform(needs_no_display: bool) -> None:
-    """Use Qt's offscreen platform for automation when there is no display to open."""
-    if os.environ.get("QT_QPA_PLATFORM"):
+def _ensure_platform(automated: bool) -> None:
+    """Use Qt's offscreen platform for automation when there is no display to open.
+
+    Raises:
+        ConfigError: there is no display and the window is meant for a person.
+    """
+    if os.environ.get("QT_QPA_PLATFORM") or not sys.platform.startswith("linux"):
         return
-    if sys.platform.startswith("linux") and not (
-        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-    ):
-        if needs_no_display:
-            os.environ["QT_QPA_PLATFORM"] = "offscreen"
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return
+    if not automated:
+        raise ConfigError(
+            "fluxcal gui needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set; run "
+            "it in a desktop session, or add --exit-when-done to run it offscreen."
+        )
+    os.environ["QT_QPA_PLATFORM"] = "offscreen"
+
+
+OFFSCREEN_NOISE = ("does not support propagateSizeHints", "does not support raise")
+"""Messages of Qt's offscreen platform about window-manager features it lacks."""
+
+
+def _quiet_offscreen() -> Any:
+    """Drop the offscreen platform's messages about features it lacks; pass on the rest."""
+    previous: list[Any] = [None]
+
+    def handler(mode: QtMsgType, context: QMessageLogContext, message: str) -> None:
+        if any(noise in message for noise in OFFSCREEN_NOISE):
+            return
+        if previous[0] is not None:
+            previous[0](mode, context, message)
+        else:
+            print(message, file=sys.stderr)
+
+    previous[0] = qInstallMessageHandler(handler)
+    return previous[0]
 
 
 def run_gui(args: argparse.Namespace) -> int:
@@ -143,8 +179,10 @@ def run_gui(args: argparse.Namespace) -> int:
     exit_when_done = bool(getattr(args, "exit_when_done", False))
     _ensure_platform(exit_when_done)
     app = QApplication.instance() or QApplication(sys.argv[:1])
+    restore_handler = None
+    if QApplication.platformName() == "offscreen":
+        restore_handler = _quiet_offscreen()
     app.setApplicationName("fluxcal")
-    app.setOrganizationName("fluxcal")
     settings: Any = getattr(args, "settings", None) or QSettings("fluxcal", "fluxcal")
     out = Path(args.out) if getattr(args, "out", None) else None
     automated = bool(getattr(args, "autorun", False)) or exit_when_done
@@ -194,6 +232,8 @@ def run_gui(args: argparse.Namespace) -> int:
         waker.stop()
         if in_main:
             signal.signal(signal.SIGINT, previous)
+        if restore_handler is not None:
+            qInstallMessageHandler(restore_handler)
     code = window.exit_code
     window.deleteLater()
     return int(code)

@@ -136,8 +136,11 @@ class ResultsView(QWidget):
         self.verdict.setText(verdict[0].upper() + verdict[1:])
         self.verdict.setStyleSheet(f"color: {'#2e7d32' if ok else '#c62828'};")
         created = calibration.get("created", "")
+        method = calibration.get("method", "")
         self.source.setText(
-            f"Sensor '{calibration.get('sensor_id', '')}', {created}. {source}".strip()
+            f"Sensor '{calibration.get('sensor_id', '')}', {created}"
+            + (f", method {method}" if method else "")
+            + f". {source}".rstrip()
         )
         _fill(self.table, [list(r) for r in m.table_rows()])
         _fill(self.directions, m.direction_rows())

@@ -422,3 +422,20 @@ def test_a_bench_file_that_does_not_exist_says_so(
     assert len(window.open_dialogs) == 1
     assert "nowhere.toml" in window.open_dialogs[0].text()
     assert not window.calibrate_view.start_button.isEnabled()
+
+
+def test_ctrl_c_during_a_run_aborts_without_asking_and_closes(qtbot: Any, make_window: Any) -> None:
+    window = make_window()
+    connect_sim(qtbot, window)
+    window.set_procedure(LONG)
+    asked: list[bool] = []
+    window.confirm_close = lambda: asked.append(True) or True
+    outcomes: list[RunOutcome] = []
+    window.run_finished.connect(outcomes.append)
+    qtbot.mouseClick(window.calibrate_view.start_button, Qt.MouseButton.LeftButton)
+    _wait_for_step(qtbot, window, "sweep")
+    window.request_quit(interrupted=True)  # what the SIGINT handler of run_gui calls
+    qtbot.waitUntil(lambda: window.closed, timeout=RUN_TIMEOUT_MS)
+    assert not asked  # the terminal's Ctrl+C was the confirmation
+    assert outcomes[0].status == "aborted" and outcomes[0].coils_safe
+    assert read_session(outcomes[0].session_path).steps["sweep"].status == "aborted"
