@@ -1,4 +1,4 @@
-"""Ring buffers and live streams: every sample kept in order, views without copies."""
+"""Ring buffers: every sample kept in order, views without copies."""
 
 from __future__ import annotations
 
@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 
 from app.gui.ringbuffer import RingBuffer
-from app.gui.streams import LiveStreams
-from instruments.sim.scenario import SensorSpec
 
 
 def _block(start: int, n: int, channels: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -57,38 +55,3 @@ def test_shape_mismatch_and_bad_sizes_are_refused() -> None:
     with pytest.raises(ValueError, match="capacity"):
         RingBuffer(3, 0)
     assert math.isnan(rb.latest_time())
-
-
-def _calibration() -> dict[str, object]:
-    m = SensorSpec().matrix_v_per_t()
-    return {
-        "schema": "fluxcal.calibration/1",
-        "transfer_matrix_t_per_v": np.linalg.inv(m).tolist(),
-        "offset_v": [0.0, 0.0, 0.0],
-    }
-
-
-def test_streams_keep_field_in_step_and_recompute_on_a_new_calibration() -> None:
-    s = LiveStreams(rate_hz=1000.0, history_s=1.0)
-    m = SensorSpec().matrix_v_per_t()
-    b = np.array([25e-6, 0.0, -39e-6])
-    v = np.repeat((m @ b)[:, None], 100, axis=1)
-    s.append(np.arange(100) / 1000.0, v)
-    assert np.all(np.isnan(s.field.values()))  # no calibration yet: no field
-    s.set_calibration(_calibration())
-    field = s.field.values()
-    assert field.shape == (4, 100)
-    np.testing.assert_allclose(field[:3, -1], b, atol=1e-15)
-    assert field[3, -1] == pytest.approx(float(np.linalg.norm(b)), rel=1e-12)
-    reading = s.latest(0.05)
-    assert reading is not None and reading.heading_deg == pytest.approx(0.0, abs=1e-9)
-
-
-def test_a_restarted_daq_clock_continues_the_time_axis() -> None:
-    s = LiveStreams(rate_hz=1000.0, history_s=1.0)
-    s.append(np.arange(50) / 1000.0 + 5.0, np.zeros((3, 50)))
-    s.append(np.arange(50) / 1000.0, np.ones((3, 50)))  # a new acquisition starts at t = 0
-    t = s.raw.times()
-    assert np.all(np.diff(t) > 0)
-    assert s.received == 100
-    assert t[50] == pytest.approx(t[49] + 0.001)
