@@ -45,6 +45,25 @@ class Aborted(Exception):
     """The operator aborted the run."""
 
 
+class _SetpointHistory:
+    """The fields commanded while stepping the supply, by the clock time each was applied."""
+
+    def __init__(self) -> None:
+        self._t_s: list[float] = []
+        self._fields_t: list[np.ndarray] = []
+
+    def add(self, t_s: float, field_t: np.ndarray) -> None:
+        """Record that (3,) ``field_t`` tesla was commanded at clock time ``t_s``."""
+        self._t_s.append(t_s)
+        self._fields_t.append(np.asarray(field_t, dtype=np.float64))
+
+    def at(self, times_s: np.ndarray) -> np.ndarray:
+        """Return the (3, N) field commanded at each of the (N,) sample times (0 before any)."""
+        k = np.searchsorted(np.asarray(self._t_s), times_s, side="right") - 1
+        fields = np.vstack([np.zeros(3), *self._fields_t])  # row 0: before the first setpoint
+        return np.ascontiguousarray(fields[k + 1].T)
+
+
 @dataclass
 class RunResult:
     status: str  # "complete", "aborted", "failed"
@@ -243,13 +262,28 @@ class Sequence:
         coil.set_output(True)
         duration = cfg.periods / cfg.frequency_hz
         per_setpoint = max(1, round(self.bench.daq.rate_hz / cfg.setpoint_rate_hz))
+        use_ao = cfg.drive == "ao" or (cfg.drive == "auto" and self.bench.daq.has_ao)
+        rec.attrs["drive"] = "ao" if use_ao else "steps"
+        self._log(
+            "info",
+            "sweep driven by "
+            + (
+                "the DAQ's hardware-timed AO"
+                if use_ao
+                else f"stepping the supply {cfg.setpoint_rate_hz:g} times a second"
+            ),
+        )
         for n, axis in enumerate(cfg.axes):
             j = AXES[axis]
             self._last_field = np.zeros(3)
             self._wait(rec, clock.now() + cfg.settle_s, n / len(cfg.axes))
+            if use_ao:
+                self._sweep_ao(rec, axis, n / len(cfg.axes), 1 / len(cfg.axes))
+                continue
             start = self._samples(rec)
             t0 = clock.now()
             setpoint = np.zeros(3)
+            applied = _SetpointHistory()
             while True:
                 t = clock.now() - t0
                 if t >= duration:
@@ -258,12 +292,49 @@ class Sequence:
                 field[j] = cfg.amplitude_t * math.sin(2 * math.pi * cfg.frequency_hz * t)
                 setpoint = field / self._k
                 coil.set_currents(setpoint, verify=False)
-                self._read(rec, per_setpoint, field, (n + t / duration) / len(cfg.axes))
+                applied.add(clock.now(), field)  # applied by the time the call returns
+                # Each sample gets the field commanded when it was taken: a reader that fell
+                # behind (a loaded CPU) reads samples older than the latest setpoint.
+                self._read(rec, per_setpoint, applied, (n + t / duration) / len(cfg.axes))
             rec.states.append(
                 StateRecord(label=axis, start=start, stop=self._samples(rec), setpoint_a=setpoint)
             )
             coil.ramp_to(np.zeros(3))
         self._end(rec)
+
+    def _sweep_ao(self, rec: StepRecord, axis: str, frac0: float, span: float) -> None:
+        """One axis of the sweep from a hardware-timed AO waveform started with the input.
+
+        AO sample k and AI sample k share the sample clock and the start trigger, so the field
+        of every sample is known exactly. The AO feeds the supply's analog programming inputs
+        (``ao_v_per_a`` volts per ampere, from the bench file); the supply's own setpoint is 0.
+        """
+        cfg, daq = self.procedure.sweep, self.bench.daq
+        j = AXES[axis]
+        rate = daq.rate_hz
+        n = round(cfg.periods / cfg.frequency_hz * rate)
+        t = np.arange(n) / rate
+        field = np.zeros((3, n))
+        field[j] = cfg.amplitude_t * np.sin(2 * math.pi * cfg.frequency_hz * t)
+        currents = field / self._k[:, None]
+        if np.max(np.abs(currents)) > self.bench.coil.max_current_a:
+            raise CoilLimitError(
+                f"the AO sweep needs {np.max(np.abs(currents)):.3f} A, above the supply limit "
+                f"{self.bench.coil.max_current_a} A; lower sweep.amplitude_t."
+            )
+        daq.stop()
+        daq.set_ao_waveform(currents * self.bench.config.daq.ao_v_per_a, rate)
+        daq.start()
+        start = self._samples(rec)
+        block = max(1, round(rate * self.bench.config.daq.block_s))
+        got = 0
+        while got < n:
+            m = min(block, n - got)
+            self._read(rec, m, field[:, got : got + m], frac0 + span * got / n)
+            got += m
+        daq.stop()  # the AO stops with it (and returns to 0 V)
+        daq.start()
+        rec.states.append(StateRecord(label=axis, start=start, stop=self._samples(rec)))
 
     def _step_noise(self) -> None:
         cfg = self.procedure.noise
@@ -353,11 +424,24 @@ class Sequence:
     def _samples(self, rec: StepRecord) -> int:
         return self._count
 
-    def _read(self, rec: StepRecord, n: int | None, field_t: np.ndarray | None, frac: float) -> Any:
+    def _read(
+        self,
+        rec: StepRecord,
+        n: int | None,
+        field_t: np.ndarray | _SetpointHistory | None,
+        frac: float,
+    ) -> Any:
         if self.abort.is_set():
             raise Aborted("aborted by the operator")
         block = self.bench.daq.read(n)
-        b = np.zeros((3, block.n)) if field_t is None else np.repeat(field_t[:, None], block.n, 1)
+        if field_t is None:
+            b = np.zeros((3, block.n))
+        elif isinstance(field_t, _SetpointHistory):
+            b = field_t.at(block.times_s())
+        elif field_t.ndim == 2:  # a field per sample (the AO sweep)
+            b = field_t[:, : block.n]
+        else:
+            b = np.repeat(field_t[:, None], block.n, 1)
         self.session.append(block, b)
         self._chunks.append((block.data_v, b, block.times_s()))
         self._count += block.n
