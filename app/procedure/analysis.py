@@ -424,6 +424,7 @@ class Primary:
     offset_sigma: np.ndarray | None = None
     noise_source: str = "none"
     extra: dict[str, Any] = field(default_factory=dict)  # more calibration.json sections
+    budget_kwargs: dict[str, Any] = field(default_factory=dict)  # the method's own Jacobians
 
 
 def _from_transfer(tr: solvers.TransferResult) -> Primary:
@@ -641,6 +642,12 @@ def _other_primary(
             o_sig,
             res.noise_source,
             extra,
+            {
+                "stage_angle_jacobian": np.asarray(res.stage_angle_jacobian),
+                "drift_jacobian": None
+                if res.drift_jacobian is None
+                else np.asarray(res.drift_jacobian),
+            },
         )
 
     from calibration.ellipsoid import ellipsoid_calibration
@@ -733,7 +740,7 @@ def _budget(
     if rec is None or not rec.states:
         return None
     duration_s = sum(s.stop - s.start for s in rec.states) / rec.rate_hz
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = dict(primary.budget_kwargs)
     if refsol is not None and primary.method in ("paper", "reversal", "lsq"):
         keep = [k for k, s in enumerate(refsol.record.states) if not s.label.startswith("zero")]
         kwargs.update(fields_t=refsol.fields, times_s=_mid_times(refsol.record)[keep])

@@ -143,6 +143,7 @@ class SweepStep:
     periods: float = 2.0
     setpoint_rate_hz: float = 50.0  # supply steps per second when there is no hardware AO
     settle_s: float = 0.5  # at zero field before each axis, so earlier steps have decayed
+    drive: Literal["auto", "ao", "steps"] = "auto"  # auto: the DAQ's AO where the bench has it
     axes: tuple[str, ...] = ("x", "y", "z")
 
     def validate(self) -> None:

@@ -471,14 +471,14 @@ class NiDaq:
         if self._ao_pending is not None:
             self._arm_ao(*self._ao_pending)
             self._ao_pending = None
-        t_before_s = self._clock.now()
         try:
             self._call(f"start AI on {self._device}", self._ai_task.start)
         except BaseException:
             self._stop_ao()
             raise
-        # Sample 0 was taken while StartTask ran: the midpoint halves the worst-case error.
-        self._t_start_s = 0.5 * (t_before_s + self._clock.now())
+        # Sample 0 was taken while StartTask ran, so its end bounds the start from above; the
+        # reads lower that bound (``_refine_start``): a sample cannot be read before it exists.
+        self._t_start_s = self._clock.now()
         self._running = True
 
     def _arm_ao(self, wave: Float64Array, rate_hz: float) -> None:
@@ -543,6 +543,7 @@ class NiDaq:
         missing = n - sum(p.shape[1] for p in parts)
         if missing:
             index, data = self._read_task(missing, timeout_s)
+            self._refine_start(index + missing - 1)
             if first_index is None:
                 first_index = index
             parts.append(data)
@@ -554,6 +555,19 @@ class NiDaq:
             data_v=np.ascontiguousarray(data_v),
             first_index=first_index,
         )
+
+    def _refine_start(self, last_index: int) -> None:
+        """Move the start time earlier when a read proves sample ``last_index`` already existed.
+
+        The start is only estimated (during a slow StartTask call on a loaded machine, or over
+        a network, the estimate can be late by the call's duration). Sample k was taken at
+        t_start + k / rate, and it is in our hands by now, so t_start <= now - k / rate: each
+        read bounds the start from above, and a blocking read that returns as its last sample
+        arrives bounds it to within the read's latency.
+        """
+        bound = self._clock.now() - last_index / self._rate_hz
+        if bound < self._t_start_s:
+            self._t_start_s = bound
 
     def _read_task(self, n: int, timeout_s: float) -> tuple[int, Float64Array]:
         assert self._reader is not None

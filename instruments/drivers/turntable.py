@@ -3,14 +3,14 @@
 The stage's line protocol (``ROT``, ``SITE``, ``MOUNT``, ``POS?``, ``*IDN?``, replies ``OK`` or
 ``ERR <code> <text>``) is tabulated in docs/protocols.md. Angles are degrees, right-handed about
 lab +z; a site is "coil" (inside the Helmholtz coil) or "earth" (the stage outside the shield);
-a mount is "upright" or "flipped-x" (turned 180 deg about lab x).
+a mount is "upright", "flipped-x" (turned 180 deg about lab x) or "side-x" (+90 deg about lab x).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any, cast, get_args
 
 from instruments.drivers.scpi import (
     DEFAULT_BAUDRATE,
@@ -24,7 +24,7 @@ from instruments.interfaces import Clock, Mount, Site
 from instruments.sim.clock import WallClock
 
 SITES: tuple[Site, ...] = ("coil", "earth")
-MOUNTS: tuple[Mount, ...] = ("upright", "flipped-x")
+MOUNTS: tuple[Mount, ...] = get_args(Mount)
 STATES = ("IDLE", "MOVING")
 
 

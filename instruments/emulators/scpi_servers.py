@@ -470,8 +470,8 @@ class TurntableDevice:
                 return f"ERR 2 bad argument {args!r}: coil or earth"
             self._bench.set_orientation(angle_deg, args, mount)  # type: ignore[arg-type]
             return "OK"
-        if args not in ("upright", "flipped-x"):
-            return f"ERR 2 bad argument {args!r}: upright or flipped-x"
+        if args not in ("upright", "flipped-x", "side-x"):
+            return f"ERR 2 bad argument {args!r}: upright, flipped-x or side-x"
         self._bench.set_orientation(angle_deg, site, args)  # type: ignore[arg-type]
         return "OK"
 

@@ -41,10 +41,17 @@ def quantization_bias_v(r: SimRig, range_v: float) -> float:
     return q / math.pi * math.exp(-2 * math.pi**2 * sigma**2 / q**2)
 
 
-@pytest.mark.parametrize("scenario", [None, OTHER_SENSOR], ids=["paper", "other-sensor"])
-def test_full_run_recovers_the_scenario_truth(scenario, tmp_path):
+@pytest.mark.parametrize(
+    ("scenario", "drive"),
+    [(None, "auto"), (OTHER_SENSOR, "steps")],
+    ids=["paper-ao-sweep", "other-sensor-stepped-sweep"],
+)
+def test_full_run_recovers_the_scenario_truth(scenario, drive, tmp_path):
+    from dataclasses import replace
+
     r = rig(scenario)
-    result = run(r, tmp_path)
+    result = run(r, tmp_path, procedure=replace(SHORT, sweep=replace(SHORT.sweep, drive=drive)))
+    assert result.records["sweep"].attrs["drive"] == ("ao" if drive == "auto" else "steps")
     assert result.status == "complete", result.error
     assert coils_safe(r)
     cal = result.calibration
@@ -157,7 +164,11 @@ def test_instrument_fault_mid_sweep_still_switches_the_coils_off(tmp_path):
         return original(currents_a, verify=verify)
 
     coil.set_currents = flaky  # type: ignore[method-assign]
-    result = run(r, tmp_path, procedure=SHORT.with_steps(["sweep"]))
+    from dataclasses import replace
+
+    stepped = SHORT.with_steps(["sweep"])
+    stepped = replace(stepped, sweep=replace(stepped.sweep, drive="steps"))
+    result = run(r, tmp_path, procedure=stepped)
     assert result.status == "failed"
     assert isinstance(result.error, LinkError)
     assert coils_safe(r)
