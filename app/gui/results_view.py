@@ -50,6 +50,7 @@ class ResultsView(QWidget):
         self.building = False
         self._generation = 0
         self._jobs: list[tuple[str, int, int, Callable[..., None], Any]] = []
+        self._columns: dict[str, int] = {}
         self._empty_tabs: set[str] = set()
         outer = QVBoxLayout(self)
         outer.setContentsMargins(4, 4, 4, 4)
@@ -102,7 +103,7 @@ class ResultsView(QWidget):
         left.addWidget(_boxed("Maximum non-orthogonality", self.nonorth))
         self.sensitivity = _table(["output", "sensitivity (\u00b1 1\u03c3)"])
         left.addWidget(_boxed("Effective sensitivities", self.sensitivity))
-        self.gates = _table(["gate", "result", "value", "limit", "reason"], stretch=4)
+        self.gates = _table(["gate", "result", "reason (value against its limit)"], stretch=2)
         left.addWidget(_boxed("Quality gates", self.gates))
         left.addStretch(1)
 
@@ -153,14 +154,10 @@ class ResultsView(QWidget):
         self.nonorth.setText(f"before calibration: {before}\nafter calibration: {after}")
         _fill(self.sensitivity, [list(r) for r in m.sensitivity_rows()])
         gate_rows = m.gates()
-        _fill(
-            self.gates,
-            [
-                [g.name, "pass" if g.passed else "FAIL", g.value, g.limit, g.reason]
-                for g in gate_rows
-            ],
-        )
+        # the reason states value and limit with their units; the bare SI numbers would not
+        _fill(self.gates, [[g.name, "pass" if g.passed else "FAIL", g.reason] for g in gate_rows])
         for r, g in enumerate(gate_rows):
+            self.gates.item(r, 2).setToolTip(f"{g.reason}\n(value {g.value}, limit {g.limit}, SI)")
             item = self.gates.item(r, 1)
             item.setForeground(QColor("#2e7d32" if g.passed else "#c62828"))
             f = item.font()
@@ -208,6 +205,7 @@ class ResultsView(QWidget):
         current = PLOT_TABS[self.plot_tabs.currentIndex()]
         jobs.sort(key=lambda j: j[0] != current)  # stable: the visible tab first
         self._jobs = jobs
+        self._columns = {t: 1 + max(j[2] for j in jobs if j[0] == t) for t, *_ in jobs}
         self._empty_tabs = {t for t in PLOT_TABS if not any(j[0] == t for j in jobs)}
         gen = self._generation
         QTimer.singleShot(0, lambda: self._run_plot_job(gen))
@@ -226,7 +224,8 @@ class ResultsView(QWidget):
         view = self.plot_widgets[tab]
         plot = view.ci.addPlot(row=row, col=col)
         build(plot, data, "dark")
-        _compact_titles(view.ci)
+        columns = self._columns.get(tab, 1)
+        _compact_titles(view.ci, max(view.width(), self.plot_tabs.width() - 12) / columns)
         view.setRange(view.range, padding=0, disableAutoPixel=False)  # re-fit the grid
         # a pause between plots lets paints and other timers through (0 ms would not)
         QTimer.singleShot(PLOT_JOB_GAP_MS, lambda: self._run_plot_job(generation))
@@ -258,16 +257,29 @@ def _thinned(curve: SweepCurve, max_points: int = SWEEP_POINTS) -> SweepCurve:
     return replace(curve, field_t=curve.field_t[::k], output_v=curve.output_v[:, ::k])
 
 
-TITLE_SIZE = "9pt"
+TITLE_SIZES = ("9pt", "8pt")
 
 
-def _compact_titles(layout: pg.GraphicsLayout, size: str = TITLE_SIZE) -> None:
-    """Set plot titles in a smaller font: a title sets its plot's minimum width, and at the
-    report's size two plots side by side would not fit the tab at 1280 px."""
+def _compact_titles(layout: pg.GraphicsLayout, width_px: float) -> None:
+    """Fit plot titles into plots ``width_px`` wide: 9 pt, then 8 pt, then two lines of 8 pt.
+
+    A title sets its plot's minimum width, and the report's titles at the report's size would
+    push two plots side by side beyond the tab at 1280 px. PlotItem gives a title 30 px of
+    height: two lines of 8 pt fit, two of 11 pt would not.
+    """
     for item in list(layout.items):
-        if isinstance(item, pg.PlotItem) and item.titleLabel.text:
-            item.titleLabel.setText(item.titleLabel.text, size=size)
-            item.layout.activate()  # now, not at the next event: the grid is re-fitted next
+        if not (isinstance(item, pg.PlotItem) and item.titleLabel.text):
+            continue
+        label = item.titleLabel
+        room = max(120.0, width_px - item.getAxis("left").width() - 16)
+        for size in TITLE_SIZES:
+            label.setText(label.text, size=size)
+            if label.item.boundingRect().width() <= room:
+                break
+        else:
+            label.item.setTextWidth(room)
+            label.updateMin()
+        item.layout.activate()  # now, not at the next event: the grid is re-fitted next
     layout.layout.activate()
 
 
@@ -296,9 +308,18 @@ class _FitTable(QTableWidget):
                 else QHeaderView.ResizeMode.ResizeToContents
             )
             header.setSectionResizeMode(c, mode)
+        # the wrapped rows' heights follow the column widths, which settle after a resize
+        self._fit_pending = False
+        header.sectionResized.connect(self._schedule_fit)
+
+    def _schedule_fit(self, *_: object) -> None:
+        if not self._fit_pending:
+            self._fit_pending = True
+            QTimer.singleShot(0, self.fit)
 
     def fit(self) -> None:
         """Make the table exactly as tall as its header and rows."""
+        self._fit_pending = False
         self.resizeRowsToContents()
         height = self.horizontalHeader().height() + 2 * self.frameWidth()
         height += sum(self.rowHeight(r) for r in range(self.rowCount()))
