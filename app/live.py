@@ -26,7 +26,7 @@ from instruments.interfaces import Block
 
 Array = npt.NDArray[np.float64]
 
-UNCALIBRATED_NOTE = "no calibration: raw volts (give a calibration.json for field and heading)"
+UNCALIBRATED_NOTE = "raw volts, no calibration; a calibration.json gives field and heading"
 
 
 @dataclass(frozen=True)

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import datetime as dt
 import html
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from PySide6.QtCore import QSettings, QStandardPaths, Qt, QThread, Signal
 from PySide6.QtGui import QAction, QCloseEvent, QFont, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
@@ -57,10 +59,12 @@ from app.gui.workers import (
     scan_hardware_job,
     write_text_job,
 )
+from app.plots import display_unit, pretty_unit
 from app.procedure.config import Procedure, load_procedure
 from app.procedure.figures import Figures
 from instruments.errors import ConfigError
 
+COIL_LABEL_EVERY_S = 0.2
 TABS = ("bench", "calibrate", "live", "results", "compass", "export")
 TAB_TITLES = ("Bench", "Calibrate", "Live", "Results", "Compass", "Export")
 MIN_SIZE = (1280, 800)
@@ -125,6 +129,7 @@ class MainWindow(QMainWindow):
         self._shutting_down = False
         self._closed = False
         self._dialogs: list[QMessageBox] = []
+        self._coil_shown_at = 0.0
         self.setWindowTitle("fluxcal - tri-axis fluxgate calibration")
         self.resize(*MIN_SIZE)
 
@@ -511,6 +516,22 @@ class MainWindow(QMainWindow):
 
     def _on_samples(self, t: Any, v: Any, b: Any) -> None:
         self.streams.append(t, v)
+        if self.running and b.shape[1]:
+            now = time.monotonic()
+            if now - self._coil_shown_at >= COIL_LABEL_EVERY_S:
+                self._coil_shown_at = now
+                self._show_run_field(b[:, -1])
+
+    def _show_run_field(self, field_t: Any) -> None:
+        """During a run the coils follow the sequence: show the field it commands."""
+        if float(np.max(np.abs(field_t))) > 0.0:
+            scale, unit = display_unit(field_t)
+            text = "Coils: ON  B = " + " ".join(f"{x * scale:+.1f}" for x in field_t)
+            self.coil_label.setText(f"{text} {pretty_unit(unit)}")
+            self.coil_label.setStyleSheet("color: white; background: #c62828; padding: 0 6px;")
+        else:
+            self.coil_label.setText("Coils: run, commanded field zero")
+            self.coil_label.setStyleSheet("color: #e65100; font-weight: bold;")
 
     def _on_run_started(self, request: RunRequest) -> None:
         self.running = True

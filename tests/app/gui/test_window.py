@@ -189,6 +189,9 @@ def test_abort_mid_step_leaves_the_coils_at_zero_and_the_session_readable(
     with qtbot.waitSignal(window.run_finished, timeout=RUN_TIMEOUT_MS) as blocker:
         qtbot.mouseClick(window.calibrate_view.start_button, Qt.MouseButton.LeftButton)
         _wait_for_step(qtbot, window, "sweep")  # the coils are driven now
+        # and the status bar says so, with the field the run commands
+        qtbot.waitUntil(lambda: "Coils: ON" in window.coil_label.text(), timeout=5_000)
+        assert "\u00b5T" in window.coil_label.text()
         assert window.calibrate_view.abort_button.isEnabled()
         qtbot.mouseClick(window.calibrate_view.abort_button, Qt.MouseButton.LeftButton)
     outcome = blocker.args[0]
