@@ -284,18 +284,26 @@ class Sequence:
             t0 = clock.now()
             setpoint = np.zeros(3)
             applied = _SetpointHistory()
+            backlog = 0
             while True:
                 t = clock.now() - t0
-                if t >= duration:
+                if t < duration:
+                    field = np.zeros(3)
+                    field[j] = cfg.amplitude_t * math.sin(2 * math.pi * cfg.frequency_hz * t)
+                    setpoint = field / self._k
+                    applied.add(clock.now(), field)
+                    coil.set_currents(setpoint, verify=False)
+                # Each sample gets the field commanded when it was taken, and the axis ends
+                # with the samples, not the clock: a reader that fell behind (a loaded CPU, a
+                # slow link) reads samples older than the latest setpoint.
+                frac = (n + min(t / duration, 1.0)) / len(cfg.axes)
+                block = self._read(rec, per_setpoint + backlog, applied, frac)
+                end_s = block.t0_s + block.n / block.rate_hz
+                if end_s >= t0 + duration:
                     break
-                field = np.zeros(3)
-                field[j] = cfg.amplitude_t * math.sin(2 * math.pi * cfg.frequency_hz * t)
-                setpoint = field / self._k
-                coil.set_currents(setpoint, verify=False)
-                applied.add(clock.now(), field)  # applied by the time the call returns
-                # Each sample gets the field commanded when it was taken: a reader that fell
-                # behind (a loaded CPU) reads samples older than the latest setpoint.
-                self._read(rec, per_setpoint, applied, (n + t / duration) / len(cfg.axes))
+                # behind by more than two setpoints: catch up in one read, not one per setpoint
+                lag = round((clock.now() - end_s) * block.rate_hz)
+                backlog = lag if lag > 2 * per_setpoint else 0
             rec.states.append(
                 StateRecord(label=axis, start=start, stop=self._samples(rec), setpoint_a=setpoint)
             )
