@@ -170,7 +170,7 @@ def test_turntable_commands(bench: VirtualBench) -> None:
         ("ROT", "ERR 2 bad argument '': give degrees"),
         ("ROT inf", "ERR 2 bad argument 'inf': give degrees"),
         ("SITE moon", "ERR 2 bad argument 'moon': coil or earth"),
-        ("MOUNT sideways", "ERR 2 bad argument 'sideways': upright or flipped-x"),
+        ("MOUNT sideways", "ERR 2 bad argument 'sideways': upright, flipped-x or side-x"),
     ],
 )
 def test_turntable_errors(bench: VirtualBench, line: str, reply: str) -> None:
