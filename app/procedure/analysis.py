@@ -154,28 +154,44 @@ def analyze_records(
 
     sweep_sens = None
     srec = records.get("sweep")
+    results: dict[str, Any] = {}
     check_b: list[np.ndarray] = []
     check_v: list[np.ndarray] = []
+    taus: dict[str, float] = {}
     if srec is not None and srec.states:
-        results = {}
-        taus: dict[str, float] = {}
         for st in srec.states:
             j = AXIS_NAMES.index(st.label)
             v = srec.raw_v[:, st.start : st.stop]
             commanded = srec.b_t[j, st.start : st.stop]
-            tau = estimate_tau_s(commanded, v, srec.rate_hz)
-            b_axis = coil_response(commanded, tau, srec.rate_hz)
+            clipped = _reaches_range(v, srec.attrs.get("range_v"), g.saturation_margin)
+            try:
+                # outputs pinned at the range are constant: no warning for their zero variance
+                with np.errstate(invalid="ignore" if clipped else "warn"):
+                    tau = estimate_tau_s(commanded, v, srec.rate_hz)
+                b_axis = coil_response(commanded, tau, srec.rate_hz)
+                r = sweep.analyze_sweep(
+                    b_axis,
+                    v,
+                    st.label,
+                    frequency_hz=float(
+                        srec.attrs.get("frequency_hz", procedure.sweep.frequency_hz)
+                    ),
+                )
+            except CalibrationError as exc:
+                # Outputs pinned at the DAQ's range cannot be fitted; that is the saturation
+                # gate's failure to report (with the reference results), not a bad input file.
+                if not clipped:
+                    raise
+                cal.setdefault("notes", []).append(
+                    f"the {st.label} sweep was not fitted: its outputs reached the DAQ range "
+                    f"(saturated; see the gate 'no saturation'): {exc}"
+                )
+                continue
             taus[st.label] = tau
             seen = np.zeros((3, b_axis.size))
             seen[j] = b_axis
             check_b.append(seen)
             check_v.append(v)
-            r = sweep.analyze_sweep(
-                b_axis,
-                v,
-                st.label,
-                frequency_hz=float(srec.attrs.get("frequency_hz", procedure.sweep.frequency_hz)),
-            )
             results[st.label] = r
             step = max(1, b_axis.size // PLOT_POINTS)
             lo, hi = r.linear_range_t
@@ -189,6 +205,7 @@ def analyze_records(
                     float(min(abs(lo), abs(hi))),
                 )
             )
+    if results:
         linear_limit = min(min(abs(x) for x in r.linear_range_t) for r in results.values())
         if set(results) == set(AXIS_NAMES):
             sweep_sens = np.array([results[a].slope_v_per_t[i] for i, a in enumerate(AXIS_NAMES)])
@@ -872,11 +889,26 @@ def _saturation_gate(records: dict[str, StepRecord], margin: float) -> dict[str,
             worst_frac, where = frac, r.name
     if not where:
         return _gate("no saturation", True, math.nan, margin, "no DAQ range recorded")
+    fix = (
+        ""
+        if worst_frac < margin
+        else ": the sensor or the DAQ input saturated; lower the fields (reference field_t, "
+        "sweep amplitude_t) or check the sensor, its range and range_v"
+    )
     return _gate(
         "no saturation",
         worst_frac < margin,
         worst_frac,
         margin,
         f"largest output reached {worst_frac * 100:.1f} % of the DAQ range in the {where} step"
-        f" (limit {margin * 100:.0f} %)",
+        f" (limit {margin * 100:.0f} %){fix}",
     )
+
+
+def _reaches_range(v: np.ndarray, range_v: Any, margin: float) -> bool:
+    """True when (3, N) volts ``v`` reach ``margin`` of the DAQ range ``range_v`` (if known)."""
+    try:
+        limit = margin * float(range_v)
+    except (TypeError, ValueError):
+        return False
+    return bool(v.size) and float(np.max(np.abs(v))) >= limit

@@ -1,4 +1,4 @@
-"""The sequence under faults that do not stop it: a reader that falls behind during the sweep."""
+"""The sequence under faults that need not stop it: a reader behind, a sensor saturating."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.procedure.events import Event, StepStarted
 from app.procedure.sequence import Sequence
 from app.procedure.session import SessionWriter
 from app.runner import session_meta
@@ -54,3 +55,25 @@ def test_a_sweep_read_late_still_labels_each_sample_with_its_own_field(
     # S_x n_x: the slope seen on output 1 for a field along x is M[0, 0]; 0.2 % is ten times
     # the scatter of the lagged runs
     assert abs(sweep["sensitivity_v_per_t"][0] - r.truth.matrix_v_per_t[0, 0]) < 2e-3 * truth
+
+
+def test_saturation_in_the_sweep_fails_its_gate_and_keeps_the_reference_result(
+    tmp_path: Path,
+) -> None:
+    r = rig()
+
+    def saturate_in_the_sweep(event: Event) -> None:
+        if isinstance(event, StepStarted) and event.step == "sweep":
+            r.sim.bench.inject_fault("sensor-saturation")
+
+    procedure = SHORT.with_steps(["reference", "sweep"])
+    with SessionWriter(tmp_path / "s.h5", session_meta(procedure, r.bench.meta())) as s:
+        result = Sequence(r.bench, procedure, s, on_event=saturate_in_the_sweep).run()
+    assert result.status == "complete", result.error
+    cal = result.calibration
+    assert cal is not None and "transfer_matrix_t_per_v" in cal  # the reference step's result
+    assert "sweep" not in cal  # no axis could be fitted
+    (gate,) = [g for g in cal["gates"] if g["name"] == "no saturation"]
+    assert not gate["passed"] and "sweep step" in gate["reason"]
+    assert "lower the fields" in gate["reason"]  # the fix
+    assert any("x sweep was not fitted" in n for n in cal["notes"])
