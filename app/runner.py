@@ -24,7 +24,7 @@ from app.procedure.sequence import RunResult, Sequence
 from app.procedure.session import SessionWriter, read_session
 from app.version import software_version
 from instruments.bench import open_bench, resolve_bench
-from instruments.errors import ConfigError, OperatorAbort
+from instruments.errors import ConfigError, DaqOverflowError, DaqTimeoutError, OperatorAbort
 from instruments.guardian import coil_guardian
 
 EXIT_OK, EXIT_USAGE, EXIT_INSTRUMENT, EXIT_GATE, EXIT_ABORTED = 0, 2, 3, 4, 130
@@ -243,6 +243,10 @@ def export(calibration_path: Path, fmt: str, fixed_point: str | None, out: Path)
     return EXIT_OK
 
 
+MONITOR_FAULTS_IN_A_ROW = 3
+"""DAQ overflows or timeouts in a row after which ``monitor`` gives up (exit 3)."""
+
+
 def monitor(
     bench: str,
     scenario: str | None,
@@ -280,8 +284,19 @@ def monitor(
         t_end = None
         try:
             with abort_on_signals(abort):
+                faults = 0
                 while not abort.is_set():
-                    block = b.daq.read()
+                    try:
+                        block = b.daq.read()
+                    except (DaqOverflowError, DaqTimeoutError) as exc:
+                        # a live view loses a moment and goes on; a DAQ that keeps failing
+                        # (or that stopped acquiring) ends it as an instrument fault
+                        faults += 1
+                        if faults >= MONITOR_FAULTS_IN_A_ROW:
+                            raise
+                        print(f"fluxcal monitor: {exc} Continuing.", file=sys.stderr, flush=True)
+                        continue
+                    faults = 0
                     t_end = t_end or block.t0_s + seconds
                     print(live.format_line(block), flush=True)
                     if block.t0_s >= t_end:
