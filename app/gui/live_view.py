@@ -230,14 +230,20 @@ class LiveView(QWidget):
                 c.setData([], [])
             return
         self._stats_age += 1.0 / REDRAW_HZ
+        field = s.live.calibrated and b.shape[1] == n
+        m = decimate_into(t, v, self._x, self._raw, 1.0)
+        if field:
+            decimate_into(t, b, self._x, self._field, 1.0)
         if self._stats_age >= STATS_EVERY_S:
-            self._choose_units(v, b)
-        m = decimate_into(t, v, self._x, self._raw, self._units["raw"][1])
+            # the min/max decimation holds the window's extremes: choose units from it, not
+            # from every sample (a scan of 7 x 10 s x 83 kHz stalled the GUI for 80 ms)
+            self._choose_units(self._raw[:, :m], self._field[:, : m if field else 0])
         x = self._x[:m]
+        self._raw[:, :m] *= self._units["raw"][1]
         for i, c in enumerate(self.raw_curves):
             c.setData(x, self._raw[i, :m])
-        if s.live.calibrated and b.shape[1] == n:
-            decimate_into(t, b, self._x, self._field, self._units["field"][1])
+        if field:
+            self._field[:, :m] *= self._units["field"][1]
             for i, c in enumerate(self.field_curves):
                 c.setData(x, self._field[i, :m])
         else:
@@ -264,14 +270,16 @@ class LiveView(QWidget):
         ru = pretty_unit(self._units["raw"][0])
         fu = pretty_unit(self._units["field"][0])
         n = v.shape[1]
-        rows = window_stats(RAW_NAMES, v * self._units["raw"][1])
+        # statistics of the unscaled samples, scaled after: no copy of the whole window
+        rows = window_stats(RAW_NAMES, v)
         if b is not None:
-            rows += window_stats(FIELD_NAMES, b * self._units["field"][1])
+            rows += window_stats(FIELD_NAMES, b)
         units = [ru] * 3 + [fu] * 4
+        scales = [self._units["raw"][1]] * 3 + [self._units["field"][1]] * 4
         for r in range(self.stats_table.rowCount()):
             if r < len(rows):
-                st = rows[r]
-                cells = [_num(st.mean), _num(st.std), _num(st.peak_to_peak), units[r]]
+                st, k = rows[r], scales[r]
+                cells = [_num(st.mean * k), _num(st.std * k), _num(st.peak_to_peak * k), units[r]]
             else:
                 cells = ["-", "-", "-", "no cal."]
             for col, text in enumerate(cells):
