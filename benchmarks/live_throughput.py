@@ -427,14 +427,17 @@ def main(argv: list[str] | None = None) -> int:
 
     out = sys.stdout
     print(file=out)
+    load = os.getloadavg()
     print(
         f"Live path, virtual bench at real time, {args.seconds:g} s per rate; redraw timer "
-        f"{REDRAW_HZ:g} Hz, DAQ blocks of {MONITOR_BLOCK_S * 1e3:g} ms",
+        f"{REDRAW_HZ:g} Hz, DAQ blocks of {MONITOR_BLOCK_S * 1e3:g} ms; {os.cpu_count()} cores, "
+        f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (other processes share them)",
         file=out,
     )
     for line in table(results):
         print(line, file=out)
     summary = _summary(results)
+    summary["load_average"] = list(load)
     print(
         f"max sustained: {summary['max_sustained_samples_per_s']:g} S/s aggregate; "
         f"every target met up to {summary['all_targets_met_up_to_samples_per_s']:g} S/s",
