@@ -81,8 +81,14 @@ def main(argv: list[str] | None = None) -> int:
         outcome: list[object] = []
         done = QEventLoop()
         window.worker.run_finished.connect(lambda o: phase.__setitem__(0, "results"))
-        window.run_finished.connect(outcome.append)
         window.results_view.plots_done.connect(lambda: QTimer.singleShot(500, done.quit))
+
+        def finished(o: object) -> None:
+            outcome.append(o)
+            if getattr(o, "calibration", None) is None:  # failed or aborted: no results to draw
+                QTimer.singleShot(500, done.quit)
+
+        window.run_finished.connect(finished)
         frames0, samples0 = window.live_view.frames, window.streams.received
         wall0 = time.perf_counter()
         due[0] = clock.nsecsElapsed() / 1e6 + args.probe_ms
@@ -101,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
             closing.exec()
 
     status = getattr(outcome[0], "status", "?") if outcome else "?"
+    if outcome and getattr(outcome[0], "error", None):
+        print(f"the run did not complete: {outcome[0].error}")  # type: ignore[attr-defined]
     speed = "as fast as possible" if args.speed is None else f"{args.speed:g}x"
     print(f"full simulated calibration ({speed}): {status}, {wall:.1f} s of wall time")
     print(f"live charts: {frames} redraws ({frames / wall:.1f} per second), {samples} samples")

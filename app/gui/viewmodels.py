@@ -117,25 +117,28 @@ def compass_point(heading_deg: float) -> str:
 # ------------------------------------------------------------------------ procedure settings
 
 
+_DEFAULT = Procedure()
+
+
 @dataclass
 class ProcedureForm:
     """The Calibrate tab's settings, in the units a person types (uT, s, Hz, deg)."""
 
-    sensor_id: str = "fluxgate"
-    method: str = "auto"
+    sensor_id: str = _DEFAULT.sensor_id
+    method: str = str(_DEFAULT.method)
     steps: dict[str, bool] = field(
-        default_factory=lambda: {s: bool(getattr(Procedure(), s).enabled) for s in STEPS}
+        default_factory=lambda: {s: bool(getattr(_DEFAULT, s).enabled) for s in STEPS}
     )
-    reference_field_ut: float = 50.0
-    reference_settle_s: float = 1.0
-    reference_average_s: float = 1.0
-    sweep_amplitude_ut: float = 100.0
-    sweep_periods: float = 2.0
-    sweep_frequency_hz: float = 0.125
-    noise_duration_s: float = 120.0
-    azimuth_step_deg: float = 10.0
-    azimuth_settle_s: float = 0.5
-    azimuth_average_s: float = 1.0
+    reference_field_ut: float = _DEFAULT.reference.field_t * 1e6
+    reference_settle_s: float = _DEFAULT.reference.settle_s
+    reference_average_s: float = _DEFAULT.reference.average_s
+    sweep_amplitude_ut: float = _DEFAULT.sweep.amplitude_t * 1e6
+    sweep_periods: float = _DEFAULT.sweep.periods
+    sweep_frequency_hz: float = _DEFAULT.sweep.frequency_hz
+    noise_duration_s: float = _DEFAULT.noise.duration_s
+    azimuth_step_deg: float = _DEFAULT.azimuth.step_deg
+    azimuth_settle_s: float = _DEFAULT.azimuth.settle_s
+    azimuth_average_s: float = _DEFAULT.azimuth.average_s
 
     @classmethod
     def from_procedure(cls, p: Procedure) -> ProcedureForm:

@@ -30,7 +30,8 @@ SHORT = Procedure(
     sensor_id="gui-test",
     connect=ConnectStep(zero_field_s=0.3),
     reference=ReferenceStep(settle_s=0.2, average_s=0.5),
-    sweep=SweepStep(periods=2.0, frequency_hz=0.5),
+    # 50 uT at 0.5 Hz slews 1.6 A/s with the 1e-4 T/A coil, within the supply's 2 A/s
+    sweep=SweepStep(periods=2.0, frequency_hz=0.5, amplitude_t=50e-6),
     noise=NoiseStep(duration_s=20.0, resolution_hz=0.2),
     azimuth=AzimuthStep(step_deg=30.0, settle_s=0.1, average_s=0.3),
 )

@@ -23,6 +23,7 @@ settle_s = 0.2
 average_s = 0.5
 [sweep]
 frequency_hz = 0.5
+amplitude_t = 50e-6
 periods = 2.0
 [noise]
 duration_s = 20.0

@@ -40,8 +40,9 @@ from instruments.errors import (
 def test_form_shows_the_procedure_in_display_units_and_returns_si() -> None:
     p = Procedure()
     form = ProcedureForm.from_procedure(p)
-    assert form.reference_field_ut == pytest.approx(50.0)
-    assert form.sweep_amplitude_ut == pytest.approx(100.0)
+    assert form.reference_field_ut == pytest.approx(p.reference.field_t * 1e6)
+    assert form.sweep_amplitude_ut == pytest.approx(p.sweep.amplitude_t * 1e6)
+    assert ProcedureForm() == form  # the form's defaults are the procedure's
     form.reference_field_ut = 30.0
     form.noise_duration_s = 60.0
     form.steps["azimuth"] = False
@@ -72,11 +73,11 @@ def test_form_carries_the_method_and_every_step() -> None:
     assert form.method == "auto"
     assert set(form.steps) == set(STEPS)
     assert form.steps["rotations"] is Procedure().rotations.enabled  # off by default
-    form.method = "scalar"
-    for step in steps_for_method("scalar"):
+    form.method = "coil-separation"
+    for step in steps_for_method("coil-separation"):
         form.steps[step] = True
     out = form.to_procedure()
-    assert out.method == "scalar" and out.rotations.enabled
+    assert out.method == "coil-separation" and out.orientations.enabled
     assert ProcedureForm.from_settings({"method": "magic"}).method == "auto"
     assert method_title("paper").startswith("paper")
 
@@ -90,8 +91,14 @@ def test_form_settings_round_trip_through_ini_strings() -> None:
     back = ProcedureForm.from_settings(flat)
     assert back == form
     # unreadable values keep their defaults
-    assert ProcedureForm.from_settings({"noise_duration_s": "abc"}).noise_duration_s == 120.0
-    assert ProcedureForm.from_settings({"noise_duration_s": "nan"}).noise_duration_s == 120.0
+    assert (
+        ProcedureForm.from_settings({"noise_duration_s": "abc"}).noise_duration_s
+        == Procedure().noise.duration_s
+    )
+    assert (
+        ProcedureForm.from_settings({"noise_duration_s": "nan"}).noise_duration_s
+        == Procedure().noise.duration_s
+    )
 
 
 def test_run_progress_follows_the_events() -> None:
