@@ -606,6 +606,10 @@ class MainWindow(QMainWindow):
             self._begin_shutdown()
 
     def _on_prompt(self, message: str) -> None:
+        if self.unattended:  # --exit-when-done: nobody is there to turn the stage
+            self.log("error", f"no operator to ask (unattended run), declining: {message}")
+            self.worker.answer_prompt(False)
+            return
         self.prompt_label.setText(
             f"\u26a0  {message}\nPress Enter (or Done) when it is done; Abort stops the run."
         )

@@ -368,6 +368,26 @@ def test_a_manual_stage_prompts_the_operator_in_a_banner(
     _coils_safe(window)
 
 
+def test_an_unattended_run_declines_a_prompt_instead_of_waiting_forever(
+    qtbot: Any, make_window: Any, tmp_path: Path
+) -> None:
+    bench_file = tmp_path / "manual.toml"
+    bench_file.write_text(
+        '[daq]\ndriver = "sim"\n[coil]\ndriver = "sim"\n[turntable]\ndriver = "manual"\n'
+    )
+    window = make_window(unattended=True)
+    window.set_procedure(SHORT)
+    from app.gui.workers import ConnectRequest
+
+    with qtbot.waitSignal(window.bench_connected, timeout=20_000):
+        window.connect_bench(ConnectRequest(str(bench_file)))
+    with qtbot.waitSignal(window.run_finished, timeout=RUN_TIMEOUT_MS) as blocker:
+        window.start_run()
+    assert blocker.args[0].exit_code == EXIT_ABORTED
+    assert "unattended" in window.log_panel.toPlainText()
+    assert not window.open_dialogs
+
+
 def test_the_compass_follows_the_simulated_stage(
     qtbot: Any, make_window: Any, headless_run: dict[str, Any]
 ) -> None:
