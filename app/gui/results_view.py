@@ -208,7 +208,7 @@ class ResultsView(QWidget):
         self._columns = {t: 1 + max(j[2] for j in jobs if j[0] == t) for t, *_ in jobs}
         self._empty_tabs = {t for t in PLOT_TABS if not any(j[0] == t for j in jobs)}
         gen = self._generation
-        QTimer.singleShot(0, lambda: self._run_plot_job(gen))
+        QTimer.singleShot(PLOT_JOB_GAP_MS, lambda: self._run_plot_job(gen))
 
     def _run_plot_job(self, generation: int) -> None:
         if generation != self._generation:
