@@ -28,8 +28,9 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
+from app.gui.decimation import BinnedDecimator
 from app.gui.streams import LiveStreams
-from app.gui.viewmodels import window_stats
+from app.gui.viewmodels import ChannelStats, window_stats
 from app.plots import display_unit, display_unit_v, palette, pretty_unit
 
 REDRAW_HZ = 30.0
@@ -141,13 +142,16 @@ class LiveView(QWidget):
     # ------------------------------------------------------------------------- set-up
     def _alloc(self, capacity: int) -> None:
         self._x = np.zeros(DISPLAY_POINTS)
+        self._x_field = np.zeros(DISPLAY_POINTS)
         self._raw = np.zeros((3, DISPLAY_POINTS))
         self._field = np.zeros((4, DISPLAY_POINTS))
+        self._raw_bins = BinnedDecimator(DISPLAY_POINTS // 2)
+        self._field_bins = BinnedDecimator(DISPLAY_POINTS // 2)
 
     def _style(self, plot: pg.PlotItem, name: str, bottom: bool) -> None:
         pal = palette("dark")
         plot.showGrid(x=True, y=True, alpha=0.25)
-        plot.setDownsampling(auto=False)  # decimate_into already did, once for all curves
+        plot.setDownsampling(auto=False)  # redraw already decimated, once for all curves
         plot.setMenuEnabled(False)
         plot.getViewBox().setMouseEnabled(x=False, y=True)
         plot.enableAutoRange(axis="y", enable=True)
@@ -231,27 +235,44 @@ class LiveView(QWidget):
             return
         self._stats_age += 1.0 / REDRAW_HZ
         field = s.live.calibrated and b.shape[1] == n
-        m = decimate_into(t, v, self._x, self._raw, 1.0)
-        if field:
-            decimate_into(t, b, self._x, self._field, 1.0)
-        if self._stats_age >= STATS_EVERY_S:
+        mf = 0
+        if n <= DISPLAY_POINTS:  # every sample is drawn
+            m = decimate_into(t, v, self._x, self._raw, 1.0)
+            if field:
+                mf = decimate_into(t, b, self._x_field, self._field, 1.0)
+        else:
+            # bins cached as they complete: a frame costs the samples that arrived since the
+            # last one, not the window (10 s x 83 kHz x 7 channels took ~6 ms a frame)
+            nominal = round(self.span_s * s.rate_hz)
+            m = self._raw_bins.decimate(s.raw, n, nominal, self._x, self._raw)
+            if field:
+                mf = self._field_bins.decimate(s.field, n, nominal, self._x_field, self._field)
+        stats_due = self._stats_age >= STATS_EVERY_S
+        if stats_due:
             # the min/max decimation holds the window's extremes: choose units from it, not
             # from every sample (a scan of 7 x 10 s x 83 kHz stalled the GUI for 80 ms)
-            self._choose_units(self._raw[:, :m], self._field[:, : m if field else 0])
+            self._choose_units(self._raw[:, :m], self._field[:, :mf])
         x = self._x[:m]
         self._raw[:, :m] *= self._units["raw"][1]
         for i, c in enumerate(self.raw_curves):
             c.setData(x, self._raw[i, :m])
         if field:
-            self._field[:, :m] *= self._units["field"][1]
+            xf = self._x_field[:mf]
+            self._field[:, :mf] *= self._units["field"][1]
             for i, c in enumerate(self.field_curves):
-                c.setData(x, self._field[i, :m])
+                c.setData(xf, self._field[i, :mf])
         else:
             for c in self.field_curves:
                 c.setData([], [])
-        if self._stats_age >= STATS_EVERY_S:
+        if stats_due:
             self._stats_age = 0.0
-            self._update_stats(v, b if s.live.calibrated else None)
+            if n <= DISPLAY_POINTS:
+                rows = window_stats(RAW_NAMES, v)
+                field_rows = window_stats(FIELD_NAMES, b) if field else None
+            else:  # from the cached bins: the same samples as drawn, no scan of the window
+                rows = self._raw_bins.stats(RAW_NAMES)
+                field_rows = self._field_bins.stats(FIELD_NAMES) if field else None
+            self._update_stats(rows, field_rows)
 
     def _choose_units(self, v: np.ndarray, b: np.ndarray) -> None:
         rs, ru = display_unit_v(v)
@@ -265,15 +286,15 @@ class LiveView(QWidget):
             for p, name in zip(self.field_plots, FIELD_NAMES, strict=True):
                 p.setLabel("left", f"{name} ({pretty_unit(fu)})")
 
-    def _update_stats(self, v: np.ndarray, b: np.ndarray | None) -> None:
-        """Show mean, std and peak-peak of every sample in the window (not the decimated)."""
+    def _update_stats(
+        self, raw_rows: list[ChannelStats], field_rows: list[ChannelStats] | None
+    ) -> None:
+        """Show mean, std and peak-peak of the samples drawn (every one, not the decimated)."""
         ru = pretty_unit(self._units["raw"][0])
         fu = pretty_unit(self._units["field"][0])
-        n = v.shape[1]
-        # statistics of the unscaled samples, scaled after: no copy of the whole window
-        rows = window_stats(RAW_NAMES, v)
-        if b is not None:
-            rows += window_stats(FIELD_NAMES, b)
+        n = raw_rows[0].n if raw_rows else 0
+        # statistics of the unscaled samples, scaled here: no copy of the whole window
+        rows = raw_rows + (field_rows or [])
         units = [ru] * 3 + [fu] * 4
         scales = [self._units["raw"][1]] * 3 + [self._units["field"][1]] * 4
         for r in range(self.stats_table.rowCount()):

@@ -33,6 +33,7 @@ class RingBuffer:
         self._head = 0  # where the next sample goes, in [0, capacity)
         self._count = 0
         self.total = 0  # samples ever appended (none is dropped before it was stored)
+        self.generation = 0  # bumped by clear(): what was derived from older samples is stale
 
     def __len__(self) -> int:
         return self._count
@@ -41,6 +42,7 @@ class RingBuffer:
         """Forget every sample (the total count is kept)."""
         self._head = 0
         self._count = 0
+        self.generation += 1
 
     def append(self, t_s: npt.ArrayLike, data: npt.ArrayLike) -> None:
         """Append (N,) timestamps in seconds and the (channels, N) samples taken at them."""

@@ -62,3 +62,37 @@ def test_pause_freezes_the_charts_while_samples_keep_arriving(qtbot: Any) -> Non
     assert after.size == 1000 and after[-1] == 20.0
     assert view.raw_plots[0].getAxis("left").labelText == "V1 (mV)"
     view.timer.stop()
+
+
+def test_a_long_fast_window_is_drawn_from_cached_bins_with_every_sample_in_its_statistics(
+    qtbot: Any,
+) -> None:
+    rate_hz = 20_000.0
+    streams = LiveStreams(rate_hz=rate_hz, history_s=12.0)
+    view = LiveView(streams)
+    qtbot.addWidget(view)
+    view.resize(1100, 600)
+    view.show()
+    qtbot.waitExposed(view)
+    view.timer.stop()
+    rng = np.random.default_rng(5)
+    block = 1_000
+    for i in range(220):  # 11 s, more than the 10 s window
+        k = np.arange(i * block, (i + 1) * block)
+        v = 0.2 + 1e-3 * rng.normal(size=(3, block))
+        if i == 150:
+            v[2, 123] = 0.5  # a single-sample spike must reach the chart
+        streams.append(k / rate_hz, v)
+    view.redraw_now()
+    y = view.raw_curves[2].getData()[1]
+    assert y.size <= DISPLAY_POINTS and y.max() == 500.0  # mV
+    # the statistics cover the samples drawn: the 10 s window less under one bin (k = 334)
+    shown = int(view.count_label.text().split()[0])
+    assert 200_000 - 334 < shown <= 200_001
+    v1 = streams.raw.values()[0, -shown:]
+    assert view.stats_table.item(0, 0).text() == f"{v1.mean() * 1e3:.5g}"
+    assert view.stats_table.item(0, 1).text() == f"{v1.std(ddof=1) * 1e3:.5g}"
+    before = view._raw_bins.computed_bins
+    streams.append(np.arange(220_000, 220_700) / rate_hz, np.full((3, 700), 0.2))
+    view.redraw()
+    assert view._raw_bins.computed_bins - before <= 3  # only the bins the block completed
