@@ -45,12 +45,14 @@ from instruments.guardian import coil_guardian
 
 Array = npt.NDArray[np.float64]
 
-SAMPLE_FLUSH_S = 0.025
-"""Wall seconds between two ``samples`` signals at most (40 per second)."""
+SAMPLE_FLUSH_S = 0.015
+"""Wall seconds between two ``samples`` signals at least (at most ~67 per second): shorter
+than a monitoring block, so each block reaches the charts on its own, without waiting."""
 PROGRESS_EVERY_S = 0.05
 """Wall seconds between two ``progress`` signals at most."""
-MONITOR_BLOCK_S = 0.05
-"""Length of one monitoring block, bench seconds."""
+MONITOR_BLOCK_S = 0.025
+"""Length of one monitoring block, bench seconds: 40 blocks a second, at least as many as the
+Live view draws frames, so every frame has new samples (50 ms blocks held it at 20 a second)."""
 COIL_STATE_EVERY_S = 0.5
 """Wall seconds between two coil read-backs while monitoring."""
 
