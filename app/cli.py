@@ -17,6 +17,7 @@ from instruments.errors import ConfigError, InstrumentError, OperatorAbort
 
 EXIT_OK, EXIT_USAGE, EXIT_INSTRUMENT, EXIT_GATE = 0, 2, 3, 4
 EXIT_ABORTED = 130
+EXIT_INTERNAL = 1
 
 
 class UsageError(Exception):
@@ -141,6 +142,14 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         # a file that cannot be read or written (disk full, no permission, not a file)
         return _fail(args, exc, EXIT_USAGE, _describe_os_error(exc))
+    except Exception as exc:  # noqa: BLE001 - a plain sentence, never a traceback (unless --debug)
+        return _fail(
+            args,
+            exc,
+            EXIT_INTERNAL,
+            f"an internal error stopped fluxcal ({type(exc).__name__}: {exc}); the coils were "
+            "ramped to zero. Run again with --debug and report the traceback.",
+        )
 
 
 def _describe_os_error(exc: OSError) -> str:

@@ -123,6 +123,7 @@ def calibrate(
         proc = proc.with_steps([s.strip() for s in steps.split(",") if s.strip()])
     if method:
         proc = proc.with_method(method)
+    proc.validate()  # the choices of --steps and --method, before anything moves
     config = resolve_bench(bench)
     out.mkdir(parents=True, exist_ok=True)
     abort = threading.Event()
@@ -149,7 +150,11 @@ def calibrate(
         raise session.error  # the run was whole, but the file could not be finished
     assert result.analysis is not None
     write_outputs(result.analysis, out)
-    return _summarise(result.analysis.calibration, out)
+    code = _summarise(result.analysis.calibration, out)
+    if not result.coils_safe:
+        print(f"fluxcal calibrate: {COILS_MAYBE_ON}.", file=sys.stderr)
+        return EXIT_INSTRUMENT
+    return code
 
 
 COILS_MAYBE_ON = (
@@ -214,8 +219,8 @@ def analyze(
 def write_outputs(analysis: Analysis, out: Path) -> None:
     """Write calibration.json, report.html and firmware/ (C header, JSON, CSV) into ``out``."""
     calibration = analysis.calibration
-    text = json.dumps(calibration, indent=2)
-    (out / "calibration.json").write_text(text + "\n")
+    text = json.dumps(calibration, indent=2) + "\n"
+    (out / "calibration.json").write_text(text)  # the header carries the hash of these bytes
     fw = out / "firmware"
     fw.mkdir(exist_ok=True)
     from app.exporting import export_text

@@ -161,8 +161,10 @@ def summarise(runs: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, fl
         d = np.array([r[method]["dtheta_arcsec"] for r in runs])
         s = np.array([r[method]["dS_ppm"] for r in runs])
         sig = [r[method]["sigma_arcsec"] for r in runs]
-        # scatter about the mean error (the bias is in the angle error column)
-        scatter = float(np.std(d - d.mean(axis=0), ddof=1)) if len(runs) > 1 else math.nan
+        # scatter about each angle's mean error (the bias is in the angle error column): three
+        # means removed from the pooled values
+        resid = d - d.mean(axis=0)
+        scatter = float(np.sqrt(np.sum(resid**2) / (resid.size - 3))) if len(runs) > 1 else math.nan
         limit = float(np.mean([r[method]["limit_arcsec"] for r in runs]))
         reported = float(np.mean(sig)) if all(x is not None for x in sig) else math.nan
         summary[method] = {

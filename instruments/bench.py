@@ -121,7 +121,11 @@ def _open(
         sc = load_scenario(scenario)
         sim = make_sim_bench(sc, speed=math.inf if speed is None else speed)
         sim.coil_limits(config.coil.max_current_a, config.coil.max_slew_a_per_s)
-    clock: Clock = sim.clock if sim is not None else WallClock(config.time_scale)
+    # Real drivers always time themselves on the wall clock (scaled only for an emulated
+    # bench): a simulated DAQ beside a real supply must not make its slew limit instantaneous.
+    # The bench's clock is the DAQ's, the one its sample timestamps are on.
+    wall: Clock = WallClock(config.time_scale)
+    clock: Clock = sim.clock if sim is not None and config.daq.driver == "sim" else wall
 
     if config.daq.driver == "sim":
         daq: Daq = sim.daq  # type: ignore[union-attr]
@@ -135,7 +139,7 @@ def _open(
             terminal=config.daq.terminal,
             rate_hz=config.daq.rate_hz,
             ao_channels=config.daq.ao_channels,
-            clock=clock,
+            clock=wall,
         )
     opened.append(daq)
 
@@ -151,7 +155,7 @@ def _open(
             max_current_a=c.max_current_a,
             max_slew_a_per_s=c.max_slew_a_per_s,
             readback_tolerance_a=c.readback_tolerance_a,
-            clock=clock,
+            clock=wall,
         )
         if c.driver == "kepco-bop":
             from instruments.drivers.kepco import KepcoBopSupply
@@ -170,7 +174,7 @@ def _open(
         from instruments.drivers.scpi import open_link
         from instruments.drivers.turntable import BenchTurntable
 
-        table = BenchTurntable(open_link(t.link or "", timeout_s=c.timeout_s), clock=clock)
+        table = BenchTurntable(open_link(t.link or "", timeout_s=c.timeout_s), clock=wall)
     else:
         from instruments.drivers.turntable import ManualTurntable
 

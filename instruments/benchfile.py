@@ -125,6 +125,19 @@ class BenchConfig:
             raise ConfigError(
                 f"time_scale = {self.time_scale} must be in (0, 1000]; use 1 for real hardware."
             )
+        if self.time_scale != 1:
+            links = [*self.coil.links, *([self.turntable.link] if self.turntable.link else [])]
+            remote = [u for u in links if not _is_loopback(u)]
+            if self.daq.grpc and not _is_loopback("socket://" + self.daq.grpc):
+                remote.append(self.daq.grpc)
+            if self.daq.driver == "nidaqmx" and not self.daq.grpc:
+                remote.append(f"local NI device {self.daq.device}")
+            if remote:
+                raise ConfigError(
+                    f"time_scale = {self.time_scale} speeds up the drivers' clocks, which is for "
+                    f"an emulated bench on this machine only, but {remote[0]} is real hardware: "
+                    "set time_scale = 1 (it would otherwise slew the coils faster than allowed)."
+                )
 
     @property
     def simulated(self) -> bool:
@@ -137,6 +150,14 @@ class BenchConfig:
 
 
 SIM_BENCH = BenchConfig(name="simulated bench")
+
+
+def _is_loopback(url: str) -> bool:
+    """True for socket://127.x.x.x:PORT, socket://localhost:PORT and pseudo-terminals."""
+    if url.startswith("/dev/pts/"):
+        return True
+    host = url.removeprefix("socket://").rpartition(":")[0]
+    return url.startswith("socket://") and (host.startswith("127.") or host == "localhost")
 
 
 def parse_bench(data: dict[str, object], source: str = "bench file") -> BenchConfig:

@@ -376,6 +376,7 @@ def analyze_records(
         unc["transfer_matrix_t_per_v"] = _list(total.transfer_matrix_t_per_v)
         if total.heading_deg is not None:
             unc["heading_deg"] = float(total.heading_deg)
+        unc["source"] = f"budget: noise ({primary.noise_source}) and declared systematics"
         unc["budget"] = budget.to_dict()
     cal["gates"] = gates
     for key in ("bench", "identity"):
@@ -756,7 +757,15 @@ def _budget(
     rec = records.get(step.get(primary.method, "reference"))
     if rec is None or not rec.states:
         return None
-    duration_s = sum(s.stop - s.start for s in rec.states) / rec.rate_hz
+    # the averaging time of the states that give A: not the zero-field states, and for the
+    # paper's method only its three +B states
+    used = [st for st in rec.states if not st.label.startswith("zero")]
+    if primary.method == "paper":
+        used = [st for st in used if st.label in ("+x", "+y", "+z")]
+    duration_s = sum(st.stop - st.start for st in used) / rec.rate_hz
+    field_t = procedure.reference.field_t
+    if primary.method in ("scalar", "ellipsoid"):
+        field_t = procedure.rotations.total_field_t or field_t
     kwargs: dict[str, Any] = dict(primary.budget_kwargs)
     if refsol is not None and primary.method in ("paper", "reversal", "lsq"):
         keep = [k for k, s in enumerate(refsol.record.states) if not s.label.startswith("zero")]
@@ -771,7 +780,7 @@ def _budget(
             primary.m,
             primary.covariance,
             spec,
-            reference_field_t=procedure.reference.field_t,
+            reference_field_t=field_t,
             duration_s=duration_s,
             method=primary.method,  # type: ignore[arg-type]
             **kwargs,
@@ -810,7 +819,7 @@ def _counts(rec: StepRecord) -> np.ndarray:
 
 
 def quantization_floor_v(rec: StepRecord, sems: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Return (3,) the bias a quantizer can leave in a state mean despite the averaging.
+    """Return (3,) the rms bias a quantizer can leave in a state mean despite the averaging.
 
     With per-sample noise sigma on a quantizer of step q, the mean's error is periodic in the
     input with amplitude (q / pi) exp(-2 pi^2 sigma^2 / q^2) (the first Fourier term); it does
@@ -821,8 +830,9 @@ def quantization_floor_v(rec: StepRecord, sems: np.ndarray, counts: np.ndarray) 
     scatter = np.median(sems * np.sqrt(counts)[None, :], axis=1)
     sigma = np.sqrt(np.clip(scatter**2 - q**2 / 12, 0.0, None))
     with np.errstate(divide="ignore", invalid="ignore"):
-        floor = q / math.pi * np.exp(-2 * math.pi**2 * sigma**2 / q**2)
-    return np.where(q > 0, floor, 0.0)
+        amplitude = q / math.pi * np.exp(-2 * math.pi**2 * sigma**2 / q**2)
+    # the input's phase within a quantizer step is unknown: the rms of the bias over it
+    return np.where(q > 0, amplitude / math.sqrt(2), 0.0)
 
 
 def _residual_gate(

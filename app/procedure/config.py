@@ -139,7 +139,7 @@ class Systematics:
 class SweepStep:
     enabled: bool = True
     frequency_hz: float = 0.125  # the paper's sweep frequency
-    amplitude_t: float = 100e-6  # peak field of the sine
+    amplitude_t: float = 90e-6  # peak field of the sine (0.9 A at 1e-4 T/A: room below 1 A)
     periods: float = 2.0
     setpoint_rate_hz: float = 50.0  # supply steps per second when there is no hardware AO
     settle_s: float = 0.5  # at zero field before each axis, so earlier steps have decayed
@@ -255,6 +255,16 @@ class Procedure:
                 )
         if len(self.sensor_id) > 200:
             raise ConfigError("sensor_id is longer than 200 characters.")
+        if self.method in ("scalar", "ellipsoid") and not self.rotations.total_field_t > 0:
+            raise ConfigError(
+                f"method {self.method!r} needs |B| at the stage: set [rotations] total_field_t "
+                "(tesla) from a reference magnetometer or your site's geomagnetic model."
+            )
+        if self.method == "paper" and not (self.connect.enabled or self.reference.interleave_zero):
+            raise ConfigError(
+                "the paper's method needs the offsets measured at zero field: enable [connect] "
+                "or set [reference] interleave_zero = true."
+            )
 
     def enabled_steps(self) -> list[str]:
         """Return the names of the steps that run, in order."""

@@ -34,7 +34,7 @@ def read_rows(path: str | Path, kind: str) -> list[list[str]]:
     """Read a CSV file of ``kind`` and check its header; return the data rows as strings."""
     path = Path(path)
     try:
-        handle = path.open(newline="", encoding="utf-8")
+        handle = path.open(newline="", encoding="utf-8-sig")  # spreadsheets write a BOM
     except OSError as exc:
         raise ConfigError(f"cannot read {kind} CSV {path}: {exc.strerror}.") from None
     with handle:
@@ -89,6 +89,21 @@ def _runs(keys: np.ndarray) -> list[tuple[int, int]]:
     return list(itertools.pairwise(edges))
 
 
+def state_label(field_t: np.ndarray, k: int) -> str:
+    """Name a reference state by its field: "+x" .. "-z" on an axis, "zero<k>" at zero field.
+
+    The analysis recognises +/-axes sets (the reversal and the paper's method) and zero-field
+    states (the drift correction) by these names, as it does for the bench's own records.
+    """
+    magnitude = float(np.linalg.norm(field_t))
+    if magnitude == 0.0:
+        return f"zero{k}"
+    j = int(np.argmax(np.abs(field_t)))
+    if abs(field_t[j]) >= magnitude * (1 - 1e-9):
+        return ("+" if field_t[j] > 0 else "-") + "xyz"[j]
+    return f"dir{k}"
+
+
 def records_from_csv(csvs: dict[str, str | None]) -> dict[str, StepRecord]:
     """Build step records from the CSV files given (reference at least)."""
     records: dict[str, StepRecord] = {}
@@ -103,7 +118,8 @@ def records_from_csv(csvs: dict[str, str | None]) -> dict[str, StepRecord]:
             t_s=np.arange(len(data), dtype=np.float64),
         )
         for k, (a, b) in enumerate(_runs(data[:, :3])):
-            rec.states.append(StateRecord(f"state{k}", a, b, field_t=data[a, :3].copy()))
+            label = state_label(data[a, :3], k)
+            rec.states.append(StateRecord(label, a, b, field_t=data[a, :3].copy()))
         rec.status = "complete"
         records["reference"] = rec
     if path := csvs.get("sweep"):

@@ -35,7 +35,7 @@ from app.procedure.events import (
 from app.procedure.recording import StateRecord, StepRecord
 from app.procedure.session import SessionWriter
 from instruments.bench import Bench
-from instruments.errors import CoilLimitError, InstrumentError
+from instruments.errors import CoilLimitError, ConfigError, InstrumentError
 
 AXES = {"x": 0, "y": 1, "z": 2}
 EARTH_FIELD_BOUND_T = 70e-6  # the largest geomagnetic field anywhere on Earth, with margin
@@ -141,6 +141,7 @@ class Sequence:
         """Run every enabled step, analyse, and return; the coils are off when it returns."""
         status, error, analysis = "complete", None, None
         try:
+            self.procedure.validate()
             self._check_limits()
             self._configure_daq()
             for index, step in enumerate(self._steps):
@@ -199,6 +200,7 @@ class Sequence:
     def _step_orientations(self) -> None:
         cfg, ref = self.procedure.orientations, self.procedure.reference
         coil, table = self.bench.coil, self.bench.turntable
+        coil.set_output(True)
         rec = self._begin("orientations")
         rec.attrs["field_t"] = ref.field_t
         axes = axis_directions()
@@ -349,10 +351,21 @@ class Sequence:
         coil = self.bench.coil
         coil.ramp_to(np.zeros(3))
         coil.set_output(False)
+        # With the coils off the outputs sit near their offsets: an automatic range narrows to
+        # hold just those, so the DAQ's quantization adds as little as it can to the noise.
+        zero = self.records.get("connect")
+        rerange = self.bench.config.daq.range_v == "auto" and zero is not None and zero.states
+        if rerange:
+            level_v = float(np.max(np.abs(zero.state_means()[1])))
+            self.bench.daq.stop()
+            self._configure_daq(expected_max_v=2 * level_v + 0.01)
         rec = self._begin("noise")
         rec.attrs["resolution_hz"] = cfg.resolution_hz
         self._hold(rec, "coils-off", None, cfg.duration_s, settle_s=0.5)
         self._end(rec)
+        if rerange:
+            self.bench.daq.stop()
+            self._configure_daq()
 
     def _step_azimuth(self) -> None:
         cfg = self.procedure.azimuth
@@ -371,32 +384,52 @@ class Sequence:
         self._end(rec)
 
     # ---------------------------------------------------------------- helpers
+    def _fields_used(self) -> dict[str, float]:
+        """Return the largest field each enabled step applies or meets, tesla."""
+        cfg = self.procedure
+        used = {
+            "reference": cfg.reference.field_t if cfg.reference.enabled else 0.0,
+            "orientations": cfg.reference.field_t if cfg.orientations.enabled else 0.0,
+            "sweep": cfg.sweep.amplitude_t if cfg.sweep.enabled else 0.0,
+            "rotations": EARTH_FIELD_BOUND_T if cfg.rotations.enabled else 0.0,
+            "azimuth": EARTH_FIELD_BOUND_T if cfg.azimuth.enabled else 0.0,
+        }
+        return used
+
     def _check_limits(self) -> None:
+        """Refuse, before anything moves, a procedure the supply's limits cannot carry."""
         cfg = self.procedure
         kmin = float(self._k.min())
-        imax = self.bench.coil.max_current_a
-        for step, field in (
-            ("reference", cfg.reference.field_t if cfg.reference.enabled else 0.0),
-            ("sweep", cfg.sweep.amplitude_t if cfg.sweep.enabled else 0.0),
-        ):
-            if field / kmin > imax:
-                raise CoilLimitError(
+        coil = self.bench.coil
+        for step in ("reference", "orientations", "sweep"):
+            field = self._fields_used()[step]
+            if field / kmin > coil.max_current_a:
+                raise ConfigError(
                     f"the {step} step needs {field / kmin:.3f} A for {field * 1e6:g} uT, above "
-                    f"the supply limit {imax} A; lower the field in the procedure."
+                    f"the supply limit {coil.max_current_a} A; lower the field in the procedure."
+                )
+        if cfg.sweep.enabled:
+            # the sine's steepest slope, 2 pi f A, must stay within the supply's slew limit
+            slew = 2 * math.pi * cfg.sweep.frequency_hz * cfg.sweep.amplitude_t / kmin
+            if slew > coil.max_slew_a_per_s:
+                raise ConfigError(
+                    f"the sweep ({cfg.sweep.amplitude_t * 1e6:g} uT at "
+                    f"{cfg.sweep.frequency_hz:g} Hz) slews {slew:.2f} A/s, above the supply's "
+                    f"{coil.max_slew_a_per_s:g} A/s; lower sweep.frequency_hz or amplitude_t."
                 )
 
-    def _configure_daq(self) -> None:
-        cfg = self.procedure
-        field = max(
-            cfg.reference.field_t if cfg.reference.enabled else 0.0,
-            cfg.sweep.amplitude_t if cfg.sweep.enabled else 0.0,
-            EARTH_FIELD_BOUND_T if cfg.azimuth.enabled else 0.0,
-        )
+    def _expected_max_v(self, field_t: float) -> float:
+        return 1.5 * self.procedure.datasheet_sensitivity_v_per_t * field_t
+
+    def _configure_daq(self, expected_max_v: float | None = None) -> None:
+        """Configure and start the DAQ for the largest field of the run (or ``expected_max_v``)."""
+        if expected_max_v is None:
+            expected_max_v = self._expected_max_v(max(self._fields_used().values()))
         d = self.bench.config.daq
         self.bench.daq.configure(
             rate_hz=d.rate_hz,
             range_v=d.range_v,
-            expected_max_v=1.5 * cfg.datasheet_sensitivity_v_per_t * field,
+            expected_max_v=expected_max_v,
             terminal=d.terminal,
             block_size=max(1, round(d.rate_hz * d.block_s)),
         )

@@ -168,6 +168,7 @@ class BenchProcess:
             if plan.name == "daq-stall" and plan.duration_s is not None:
                 self.bench.stall_s = plan.duration_s
         self.faults = sorted(faults, key=lambda f: f.at_s)
+        self._daq_first_s: float | None = None
         self._stop = threading.Event()
         self._started: list[Any] = []
         try:
@@ -195,8 +196,10 @@ class BenchProcess:
             if t is not None
         ]
         calls = getattr(self.daq.servicer, "calls", None)
-        if calls and not times:
-            times.append(self.bench.now())
+        if calls and not times and self._daq_first_s is None:
+            self._daq_first_s = self.bench.now()  # latched: the first time a DAQ call was seen
+        if self._daq_first_s is not None:
+            times.append(self._daq_first_s)
         return min(times) if times else None
 
     def bench_file(self) -> str:

@@ -24,7 +24,7 @@ from instruments.sim.scenario import Scenario, load_scenario, parse_scenario
 SHORT = Procedure(
     connect=ConnectStep(zero_field_s=0.5),
     reference=ReferenceStep(settle_s=0.2, average_s=1.0),
-    sweep=SweepStep(periods=2.0, frequency_hz=0.5),
+    sweep=SweepStep(periods=2.0, frequency_hz=0.5, amplitude_t=50e-6),
     noise=NoiseStep(duration_s=40.0, resolution_hz=0.1),
     azimuth=AzimuthStep(step_deg=30.0, settle_s=0.1, average_s=0.5),
 )

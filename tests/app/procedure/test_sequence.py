@@ -28,17 +28,18 @@ def coils_safe(r: SimRig) -> bool:
     return bool(np.all(r.sim.bench.coil_currents_a() == 0) and not any(r.sim.bench.output_on()))
 
 
-def quantization_bias_v(r: SimRig, range_v: float) -> float:
-    """Bound on the bias that quantization leaves in a mean of noisy samples.
+def quantization_bias_v(r: SimRig, range_v: float) -> np.ndarray:
+    """The (3,) rms bias that quantization leaves in a mean of noisy samples, per output.
 
     For Gaussian noise sigma on a quantizer of step q the mean's error is periodic in the input
-    with amplitude (q / pi) exp(-2 pi^2 sigma^2 / q^2) (first Fourier term; the others are
-    far smaller), so that is the bound, with sigma the per-sample noise before the quantizer.
+    with amplitude (q / pi) exp(-2 pi^2 sigma^2 / q^2) (first Fourier term; the others are far
+    smaller); over the unknown phase of the input within a step its rms is that over sqrt(2).
+    sigma is each output's noise per sample before the quantizer, from the scenario.
     """
     t = r.truth
     q = 2 * range_v / 2**t.bits
-    sigma = math.sqrt(t.input_noise_v**2 + float(np.min(t.noise_v_per_rthz)) ** 2 * 500.0)
-    return q / math.pi * math.exp(-2 * math.pi**2 * sigma**2 / q**2)
+    sigma = np.sqrt(t.input_noise_v**2 + t.noise_v_per_rthz**2 * r.bench.daq.rate_hz / 2)
+    return q / math.pi * np.exp(-2 * math.pi**2 * sigma**2 / q**2) / math.sqrt(2)
 
 
 @pytest.mark.parametrize(
@@ -69,8 +70,14 @@ def test_full_run_recovers_the_scenario_truth(scenario, drive, tmp_path):
     sigma_mean_v = np.hypot(per_sample_v / math.sqrt(n), quantization_bias_v(r, range_v))
     expected = sigma_mean_v * math.sqrt(2) / (2 * field_t)
     ratio = np.asarray(unc["sensitivity_v_per_t"]) / expected
-    # the floor is an amplitude bound, the noise an rms: between the two lies a factor ~1.4
-    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    if truth.bits >= 24:
+        # noise-limited: the reported sigma rests on sample deviations of 1000 samples each
+        # (~2 % each), so it matches the scenario's to well within 10 %
+        assert np.all((ratio > 0.9) & (ratio < 1.1)), ratio
+    else:
+        # a 16-bit DAQ: the quantizer's floor dominates, and its estimate from the data
+        # (exp(-2 pi^2 sigma^2 / q^2) at sigma / q ~ 0.3) moves ~3x faster than sigma does
+        assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
 
     # the truth lies within 5 of the reported sigmas
     s = np.asarray(cal["sensitivity_v_per_t"])
@@ -166,7 +173,7 @@ def test_instrument_fault_mid_sweep_still_switches_the_coils_off(tmp_path):
     coil.set_currents = flaky  # type: ignore[method-assign]
     from dataclasses import replace
 
-    stepped = SHORT.with_steps(["sweep"])
+    stepped = SHORT.with_steps(["reference", "sweep"])
     stepped = replace(stepped, sweep=replace(stepped.sweep, drive="steps"))
     result = run(r, tmp_path, procedure=stepped)
     assert result.status == "failed"
@@ -174,6 +181,7 @@ def test_instrument_fault_mid_sweep_still_switches_the_coils_off(tmp_path):
     assert coils_safe(r)
     data = read_session(tmp_path / "session.h5")
     assert data.steps["connect"].status == "complete"
+    assert data.steps["reference"].status == "complete"
     assert data.steps["sweep"].status == "aborted"
 
 
