@@ -706,19 +706,7 @@ def _other_primary(
         frame_alignment="rotated into the lab frame from the stage orientations",
         total_field_t=total,
     )
-    tr_sig = None
-    if cov is not None:
-        # first order: dA = -A dM A, with A in the lab frame
-        jac = np.zeros((12, 12))
-        for i in range(3):
-            for j in range(3):
-                dm = np.zeros((3, 3))
-                dm[i, j] = 1.0
-                da = -a @ dm @ a
-                for r in range(3):
-                    jac[4 * r : 4 * r + 3, 4 * i + j] = da[r]
-            jac[4 * i + 3, 4 * i + 3] = 1.0
-        tr_sig = _sigma_blocks(jac @ cov @ jac.T)
+    a_sig, o_sig = _sigma_blocks(solvers._transfer_covariance(a, cov))
     return Primary(
         method,
         a,
@@ -726,8 +714,8 @@ def _other_primary(
         m,
         cov,
         float(np.linalg.cond(m)),
-        None if tr_sig is None else tr_sig[0],
-        None if tr_sig is None else tr_sig[1],
+        a_sig,
+        o_sig,
         res.noise_source,
         {method: details},
     )
