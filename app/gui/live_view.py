@@ -1,14 +1,16 @@
 """The Live tab: strip charts of the raw outputs and the calibrated field, with statistics.
 
-A QTimer redraws at ``REDRAW_HZ`` from the ring buffers of ``LiveStreams``: the visible window is
-copied (scaled to its display unit) into preallocated arrays and handed to ``setData``. Samples
-are appended as they arrive, whether or not the charts are paused or drawn, so drawing never
-loses one.
+A QTimer looks at ``REDRAW_HZ`` for new samples in the ring buffers of ``LiveStreams`` and
+redraws when there are: the visible window is decimated to a min and a max per bin (bins cached
+as they complete, ``app.gui.decimation``), scaled to its display unit in preallocated arrays
+and handed to ``setData``. Samples are appended as they arrive, whether or not the charts are
+paused or drawn, so drawing never loses one; decimation is for display only.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pyqtgraph as pg
@@ -33,7 +35,10 @@ from app.gui.streams import LiveStreams
 from app.gui.viewmodels import ChannelStats, window_stats
 from app.plots import display_unit, display_unit_v, palette, pretty_unit
 
-REDRAW_HZ = 30.0
+REDRAW_HZ = 60.0
+"""How often the timer looks for new samples; a frame is drawn only when some arrived (the
+monitor delivers 40 blocks a second). At 30 Hz a block waited up to 33 ms for its frame,
+and with the frame's own ~15 ms the newest samples reached the pixels up to 50 ms late."""
 SIDE_PANEL_PX = 340
 DISPLAY_POINTS = 1200
 """Points per curve handed to pyqtgraph: a min and a max for each of 600 columns, more than
@@ -57,6 +62,7 @@ class LiveView(QWidget):
         self.frames = 0
         self._units = {"raw": ("V", 1.0), "field": ("uT", 1e6)}
         self._stats_age = math.inf
+        self._stats_clock = time.monotonic()
         self._last_total = -1
         self._alloc(streams.raw.capacity)
 
@@ -233,7 +239,9 @@ class LiveView(QWidget):
             for c in (*self.raw_curves, *self.field_curves):
                 c.setData([], [])
             return
-        self._stats_age += 1.0 / REDRAW_HZ
+        now = time.monotonic()
+        self._stats_age += now - self._stats_clock
+        self._stats_clock = now
         field = s.live.calibrated and b.shape[1] == n
         mf = 0
         if n <= DISPLAY_POINTS:  # every sample is drawn
