@@ -82,6 +82,9 @@ class RateResult:
     blocks_measured: int
     blocks_not_drawn: int
     gui_stall_ms_max: float
+    gui_stall_worst_on_cpu_ms: float
+    gui_stall_worst_waiting_for_core_ms: float
+    gui_waiting_for_core_percent: float
     gui_stall_ms_p99: float
     cpu_percent: float
     cpu_gui_percent: float
@@ -288,18 +291,30 @@ def main(argv: list[str] | None = None) -> int:
             g.viewport().installEventFilter(watch)
         view.timer.timeout.connect(after_redraw)  # connected after redraw: runs after it
 
-        # GUI-thread stall probe
+        # GUI-thread stall probe; the kernel's schedstat of the GUI thread tells, for the
+        # interval before each firing, how long the thread ran and how long it was runnable
+        # but waited for a core (taken by another thread or process)
         lateness_ms: list[float] = []
+        sched: list[tuple[float, float]] = []  # (on-CPU ms, waiting-for-a-core ms) per firing
         clock = QElapsedTimer()
         clock.start()
         probe = QTimer()
         probe.setTimerType(Qt.TimerType.PreciseTimer)
         probe.setSingleShot(True)
         due = [0.0]
+        sched_fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        last_sched = [0.0, 0.0]
+
+        def read_sched() -> tuple[float, float]:
+            run_ns, wait_ns, _ = os.pread(sched_fd, 128, 0).split()
+            return int(run_ns) / 1e6, int(wait_ns) / 1e6
 
         def fire() -> None:
             now = clock.nsecsElapsed() / 1e6
+            run_ms, wait_ms = read_sched()
             lateness_ms.append(max(0.0, now - due[0]))
+            sched.append((run_ms - last_sched[0], wait_ms - last_sched[1]))
+            last_sched[:] = [run_ms, wait_ms]
             due[0] = clock.nsecsElapsed() / 1e6 + args.probe_ms
             probe.start(round(args.probe_ms))
 
@@ -329,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
 
             frames.clear()
             lateness_ms.clear()
+            sched.clear()
+            last_sched[:] = read_sched()
             paints0 = paints[0]
             cpu0 = time.process_time()
             threads0 = thread_cpu_s()
@@ -347,9 +364,13 @@ def main(argv: list[str] | None = None) -> int:
             threads1 = thread_cpu_s()
             blocks, read_cpu1 = daq.snapshot()
             behind_s = sim_clock.now() - window.streams.raw.latest_time()
-            frames_measured = list(frames)
             paints_measured = paints[0] - paints0
             lateness = np.asarray(lateness_ms) if lateness_ms else np.zeros(1)
+            worst = int(np.argmax(lateness))
+            worst_run_ms, worst_wait_ms = sched[worst] if sched else (0.0, 0.0)
+            spin(0.2)  # the frames of the last blocks read
+            frames_all = list(frames)
+            frames_measured = [f for f in frames_all if f[1] < wall1]
             if args.screenshots:
                 Path(args.screenshots).mkdir(parents=True, exist_ok=True)
                 window.grab().save(str(Path(args.screenshots) / f"live-{rate:.0f}.png"))
@@ -373,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
             bench_cpu = sum(
                 v - threads0.get(k, 0.0) for k, v in threads1.items() if "fluxcal-bench" in k
             )
-            latencies = _latencies_ms(blocks, frames_measured, offset_s, wall0, wall1)
+            latencies = _latencies_ms(blocks, frames_all, offset_s, wall0, wall1)
             drawn = np.asarray([x for x in latencies if math.isfinite(x)])
             if drawn.size == 0:
                 drawn = np.asarray([math.inf])
@@ -396,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
                 blocks_measured=len(latencies),
                 blocks_not_drawn=sum(1 for x in latencies if not math.isfinite(x)),
                 gui_stall_ms_max=float(lateness.max()),
+                gui_stall_worst_on_cpu_ms=worst_run_ms,
+                gui_stall_worst_waiting_for_core_ms=worst_wait_ms,
+                gui_waiting_for_core_percent=100.0 * sum(w for _, w in sched) / 1e3 / wall,
                 gui_stall_ms_p99=float(np.percentile(lateness, 99)),
                 cpu_percent=100.0 * (cpu1 - cpu0) / wall,
                 cpu_gui_percent=100.0 * gui_cpu / wall,
@@ -421,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
         if not window.closed:
             closing.exec()
         workers.open_bench = real_open_bench  # type: ignore[assignment]
+        os.close(sched_fd)
         if profiler is not None:
             profiler.dump_stats(args.profile)
     del qapp
@@ -473,7 +498,8 @@ def _latencies_ms(
 
 HEADER = (
     "| aggregate S/s | per channel Hz | lost (DAQ + pipeline) | fps | latency p50 / p95 / max ms "
-    "| GUI stall max ms | CPU % (GUI / bench, of it simulator) | behind ms | targets |"
+    "| GUI stall max ms (on CPU / waiting for a core) "
+    "| CPU % (GUI / bench, of it simulator) | behind ms | targets |"
 )
 
 
@@ -482,7 +508,8 @@ def _row(r: RateResult) -> str:
         f"| {r.aggregate_samples_per_s:,.0f} | {r.per_channel_hz:,.0f} | "
         f"{r.dropped_samples} ({r.daq_lost_samples} + {r.pipeline_dropped_samples}) | "
         f"{r.fps:.1f} | {r.latency_ms_p50:.0f} / {r.latency_ms_p95:.0f} / "
-        f"{r.latency_ms_max:.0f} | {r.gui_stall_ms_max:.0f} | "
+        f"{r.latency_ms_max:.0f} | {r.gui_stall_ms_max:.0f} "
+        f"({r.gui_stall_worst_on_cpu_ms:.0f} / {r.gui_stall_worst_waiting_for_core_ms:.0f}) | "
         f"{r.cpu_percent:.0f} ({r.cpu_gui_percent:.0f} / {r.cpu_bench_percent:.0f}, "
         f"{r.cpu_simulator_percent:.0f}) | {r.behind_ms:.0f} | "
         f"{'met' if r.targets_met else 'missed'} |"
