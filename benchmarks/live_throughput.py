@@ -196,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="wall seconds before measuring (default: the visible window + 1 s, so it is full)",
     )
+    p.add_argument(
+        "--span", type=float, default=None, help="the Live view's window, s (default: its own)"
+    )
     p.add_argument("--calibration", default=None, help="calibration.json to monitor with")
     p.add_argument("--probe-ms", type=float, default=5.0, help="GUI-thread probe timer interval")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
@@ -241,6 +244,13 @@ def main(argv: list[str] | None = None) -> int:
         window.show()
         window.tabs.setCurrentIndex(TABS.index("live"))
         view = window.live_view
+        if args.span is not None:
+            index = view.span.findData(args.span)
+            if index < 0:
+                choices = ", ".join(f"{view.span.itemData(i):g}" for i in range(view.span.count()))
+                print(f"--span {args.span:g}: the Live view offers {choices} s", file=sys.stderr)
+                return 2
+            view.span.setCurrentIndex(index)
 
         def spin(seconds: float, until: Any = None) -> bool:
             """Run the event loop for ``seconds`` or until ``until()`` is true."""
@@ -289,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         watch = PaintWatch()
         for g in (view.raw_graphics, view.field_graphics):
             g.viewport().installEventFilter(watch)
+        span_s = view.span_s
         view.timer.timeout.connect(after_redraw)  # connected after redraw: runs after it
 
         # GUI-thread stall probe; the kernel's schedstat of the GUI thread tells, for the
@@ -455,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     print(
         f"Live path, virtual bench at real time, {args.seconds:g} s per rate; redraw timer "
-        f"{REDRAW_HZ:g} Hz, DAQ blocks of {MONITOR_BLOCK_S * 1e3:g} ms; {os.cpu_count()} cores, "
+        f"{REDRAW_HZ:g} Hz, DAQ blocks of {MONITOR_BLOCK_S * 1e3:g} ms, window {span_s:g} s; "
+        f"{os.cpu_count()} cores, "
         f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (other processes share them)",
         file=out,
     )
