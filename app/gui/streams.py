@@ -22,6 +22,8 @@ Array = npt.NDArray[np.float64]
 
 HISTORY_S = 60.0
 """Seconds of samples the strip charts keep (whatever their visible window)."""
+RECOMPUTE_CHUNK = 65_536
+"""Samples recomputed at once when the calibration changes."""
 
 
 class LiveStreams:
@@ -60,11 +62,13 @@ class LiveStreams:
     def set_calibration(self, calibration: Mapping[str, Any] | None) -> None:
         """Use ``calibration`` from now on and recompute the field of every sample kept."""
         self.live = LiveField(calibration)
-        t = self.raw.times().copy()
-        v = self.raw.values().copy()
+        # straight from views of the raw buffer, a chunk at a time: copying 60 s at 83 kHz
+        # whole and computing on it took 1.5 s of fresh temporaries; chunks take 0.2 s
+        t, v = self.raw.times(), self.raw.values()
         self.field.clear()
-        if t.size:
-            self.field.append(t, self._field_rows(v))
+        for lo in range(0, t.size, RECOMPUTE_CHUNK):
+            hi = lo + RECOMPUTE_CHUNK
+            self.field.append(t[lo:hi], self._field_rows(v[:, lo:hi]))
 
     def append(self, t_s: npt.ArrayLike, raw_v: npt.ArrayLike) -> None:
         """Append (N,) DAQ timestamps and (3, N) raw volts; a restarted DAQ clock is continued."""

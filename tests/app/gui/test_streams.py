@@ -42,3 +42,21 @@ def test_a_restarted_daq_clock_continues_the_time_axis() -> None:
     assert np.all(np.diff(t) > 0)
     assert s.received == 100
     assert t[50] == pytest.approx(t[49] + 0.001)
+
+
+def test_a_recalibration_recomputes_every_kept_sample_chunk_by_chunk_in_order() -> None:
+    from app.gui.streams import RECOMPUTE_CHUNK
+
+    n = 2 * RECOMPUTE_CHUNK + 123  # two whole chunks and a part, in a buffer that wrapped
+    s = LiveStreams(rate_hz=1000.0, history_s=n / 1000.0)
+    rng = np.random.default_rng(8)
+    v = rng.normal(scale=0.1, size=(3, n + 500))
+    s.append(np.arange(n + 500) / 1000.0, v)
+    s.set_calibration(_calibration())
+    a = np.asarray(_calibration()["transfer_matrix_t_per_v"])
+    expected = a @ v[:, -n:]
+    np.testing.assert_array_equal(s.field.times(), s.raw.times())
+    np.testing.assert_allclose(s.field.values()[:3], expected, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(
+        s.field.values()[3], np.linalg.norm(expected, axis=0), rtol=1e-12, atol=1e-18
+    )
