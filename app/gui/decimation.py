@@ -30,6 +30,8 @@ Array = npt.NDArray[np.float64]
 
 CHUNK_SAMPLES = 16_384
 """Samples per channel handled at once when many bins complete together."""
+BACKFILL_SAMPLES = 1 << 19
+"""Samples per channel a call computes at most when it builds the cache anew (~5 ms)."""
 
 
 class BinnedDecimator:
@@ -37,12 +39,19 @@ class BinnedDecimator:
 
     Args:
         bins: bins per curve at most (two points each).
+        backfill_samples: samples per channel computed at most per call when the cache has
+            to be built anew (a longer window, a new calibration, a view shown again): the
+            newest bins first, the older ones over the next calls, so no call blocks long.
     """
 
-    def __init__(self, bins: int) -> None:
-        if bins < 1:
-            raise ValueError(f"a decimator needs bins >= 1, not {bins}")
+    def __init__(self, bins: int, backfill_samples: int = BACKFILL_SAMPLES) -> None:
+        if bins < 1 or backfill_samples < 1:
+            raise ValueError(
+                f"a decimator needs bins >= 1 and backfill_samples >= 1, not {bins}, "
+                f"{backfill_samples}"
+            )
         self.bins = bins
+        self.backfill_samples = backfill_samples
         self.computed_bins = 0
         """Complete bins computed so far (each only once while the cache holds)."""
         self._cap = bins + 2
@@ -100,7 +109,7 @@ class BinnedDecimator:
             self._buf = None
         if buf is not self._buf or buf.generation != self._generation or k != self._k:
             self._buf, self._generation, self._k = buf, buf.generation, k
-            self._lo = self._hi = 0
+            self._lo = self._hi = total // k
         base = total - count  # absolute index of the oldest sample in the ring
         start = total - n  # ... and of the window's oldest
         j_end = total // k  # complete bins end here; the partial newest bin starts at j_end k
@@ -108,14 +117,20 @@ class BinnedDecimator:
         p_start = max(j_end * k, start)
         if total > p_start and j_end - j0 + 1 > self.bins:
             j0 = j_end + 1 - self.bins  # keep room for the partial bin
-        if self._hi < j0 or self._lo > j0:
-            self._lo = self._hi = j0  # nothing cached is of use
+        budget = max(1, self.backfill_samples // k)
+        if self._hi < j0 or j_end - self._hi > budget:
+            self._lo = self._hi = j_end  # too far behind: start again from the newest bins
         values = buf.values()
         times = buf.times()
         if j_end > self._hi:
             self._compute(values, times, base, self._hi, j_end, k)
             self._hi = j_end
+        if self._lo > j0:  # fill in older bins, newest first, within the budget
+            a = max(j0, self._lo - budget)
+            self._compute(values, times, base, a, self._lo, k)
+            self._lo = a
         self._lo = max(self._lo, self._hi - self._cap)
+        j0 = max(j0, self._lo)  # while filling in, only the bins computed so far are drawn
 
         slots = np.arange(j0, j_end, dtype=np.int64) % self._cap
         r = total - p_start

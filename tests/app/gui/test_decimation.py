@@ -123,3 +123,25 @@ def test_a_spike_survives_and_an_empty_buffer_draws_nothing() -> None:
     rb.append(np.arange(1_000) / RATE_HZ, data)
     m = dec.decimate(rb, 1_000, 1_000, x, y)
     assert y[1, :m].max() == 9.0 and y[0, :m].max() == 0.0
+
+
+def test_a_cache_built_anew_fills_in_from_the_newest_bins_within_its_budget() -> None:
+    rng = np.random.default_rng(15)
+    rb = RingBuffer(3, 20_000)
+    bins = 100
+    dec = BinnedDecimator(bins, backfill_samples=2_000)  # 2000 // k=101: 19 bins a call
+    x, y = np.zeros(2 * bins), np.zeros((3, 2 * bins))
+    _fill(rb, rng, 15_000)
+    window = 10_000
+    k = dec.bin_size(window, window)
+    rx, ry, _ = _reference(rb, window, k, bins)
+    drawn = []
+    for _ in range(8):
+        before = dec.computed_bins
+        m = dec.decimate(rb, window, window, x, y)
+        assert dec.computed_bins - before <= 2_000 // k  # no call does more than its budget
+        # what is drawn is always the newest part of the full result, exact
+        np.testing.assert_array_equal(x[:m], rx[rx.size - m :])
+        np.testing.assert_array_equal(y[:, :m], ry[:, ry.shape[1] - m :])
+        drawn.append(m)
+    assert drawn[0] < drawn[1] < drawn[2] and drawn[-1] == rx.size  # filled in over calls
