@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from instruments.errors import ConfigError
+from instruments.tomlconfig import read_input_file
 
 CALIBRATION_SCHEMA = "fluxcal.calibration/1"
 MAX_CALIBRATION_BYTES = 10_000_000
@@ -18,12 +19,7 @@ MAX_CALIBRATION_BYTES = 10_000_000
 
 def load_calibration(path: Path) -> tuple[dict[str, Any], str]:
     """Load and check a calibration.json; return (the dict, its exact text for hashing)."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"cannot read calibration file {path}: {exc.strerror}.") from None
-    if len(raw) > MAX_CALIBRATION_BYTES:
-        raise ConfigError(f"{path} is {len(raw)} bytes; that is not a calibration.json.")
+    raw = read_input_file(path, "calibration", MAX_CALIBRATION_BYTES)
     try:
         text = raw.decode("utf-8")
         data = json.loads(text)
@@ -31,6 +27,11 @@ def load_calibration(path: Path) -> tuple[dict[str, Any], str]:
         raise ConfigError(
             f"{path} is not valid JSON ({exc}); give the calibration.json "
             "that fluxcal calibrate wrote."
+        ) from None
+    except RecursionError:
+        raise ConfigError(
+            f"{path} nests its JSON too deeply to read; give the calibration.json that "
+            "fluxcal calibrate wrote."
         ) from None
     check_calibration(data, str(path))
     return data, text

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import tomllib
 import types
 import typing
@@ -24,23 +26,74 @@ T = TypeVar("T")
 MAX_CONFIG_BYTES = 1_000_000
 
 
-def read_toml(path: str | Path, what: str) -> dict[str, Any]:
-    """Read and parse a TOML file; errors name the file and say what to fix."""
-    path = Path(path)
+def _open_regular(path: Path, what: str) -> int:
+    """Open ``path`` for reading and return the descriptor, if it is a regular file.
+
+    Opened without blocking and checked on the open descriptor, so a FIFO (which would wait for
+    a writer), a device (/dev/zero never ends) or a directory is refused, not read.
+    """
     try:
-        raw = path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except FileNotFoundError:
         raise ConfigError(f"{what} file {path} does not exist; check the path.") from None
     except OSError as exc:
         raise ConfigError(f"cannot read {what} file {path}: {exc.strerror}.") from None
-    if len(raw) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{what} file {path} is {len(raw)} bytes; a {what} file is small TOML.")
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ConfigError(
+            f"{what} file {path} is not a regular file (a directory, a device or a pipe); "
+            f"give the path of the {what} file."
+        )
+    return fd
+
+
+def check_input_file(path: str | Path, what: str) -> int:
+    """Raise ConfigError unless ``path`` is a readable regular file; return its size in bytes."""
+    fd = _open_regular(Path(path), what)
     try:
-        return tomllib.loads(raw.decode("utf-8"))
+        return os.fstat(fd).st_size
+    finally:
+        os.close(fd)
+
+
+def read_input_file(path: str | Path, what: str, max_bytes: int) -> bytes:
+    """Read a small input file whole; refuse what is not a regular file or exceeds max_bytes."""
+    path = Path(path)
+    fd = _open_regular(path, what)
+    try:
+        with os.fdopen(fd, "rb") as f:
+            raw = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {what} file {path}: {exc.strerror}.") from None
+    if len(raw) > max_bytes:
+        raise ConfigError(
+            f"{what} file {path} is larger than {max_bytes} bytes; that is not a {what} file."
+        )
+    return raw
+
+
+def parse_toml_text(text: str, what: str, source: str | Path) -> dict[str, Any]:
+    """Parse TOML text; errors name the source and say what to fix."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} file {source} is not valid TOML: {exc}.") from None
+    except RecursionError:
+        raise ConfigError(
+            f"{what} file {source} nests arrays or tables too deeply to read; a {what} file "
+            "needs at most a few levels."
+        ) from None
+
+
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """Read and parse a TOML file; errors name the file and say what to fix."""
+    path = Path(path)
+    raw = read_input_file(path, what, MAX_CONFIG_BYTES)
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise ConfigError(f"{what} file {path} is not UTF-8 text; save it as UTF-8 TOML.") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{what} file {path} is not valid TOML: {exc}.") from None
+    return parse_toml_text(text, what, path)
 
 
 def build(cls: type[T], data: Any, where: str) -> T:

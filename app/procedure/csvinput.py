@@ -20,6 +20,7 @@ import numpy as np
 
 from app.procedure.recording import StateRecord, StepRecord
 from instruments.errors import ConfigError
+from instruments.tomlconfig import check_input_file
 
 HEADERS = {
     "reference": ["bx_t", "by_t", "bz_t", "v1_v", "v2_v", "v3_v"],
@@ -33,6 +34,7 @@ MAX_ROWS = 20_000_000
 def read_rows(path: str | Path, kind: str) -> list[list[str]]:
     """Read a CSV file of ``kind`` and check its header; return the data rows as strings."""
     path = Path(path)
+    check_input_file(path, f"{kind} CSV")  # no FIFO, device or directory
     try:
         handle = path.open(newline="", encoding="utf-8-sig")  # spreadsheets write a BOM
     except OSError as exc:

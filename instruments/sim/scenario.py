@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from instruments.errors import ConfigError
-from instruments.tomlconfig import build, read_toml, to_plain
+from instruments.tomlconfig import build, parse_toml_text, read_toml, to_plain
 
 Float64Array = npt.NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -212,13 +212,7 @@ class Scenario:
 
 def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     """Parse and validate scenario TOML text; errors name the source and the key."""
-    import tomllib
-
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"scenario {source} is not valid TOML: {exc}.") from None
-    return Scenario.from_dict(data, source)
+    return Scenario.from_dict(parse_toml_text(text, "scenario", source), source)
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:
