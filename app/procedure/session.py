@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import io
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,7 @@ import numpy as np
 from app.procedure.recording import StateRecord, StepRecord
 from instruments.errors import ConfigError
 from instruments.interfaces import Block
+from instruments.tomlconfig import check_input_file
 
 SCHEMA = "fluxcal.session/1"
 FLUSH_EVERY_S = 5.0
@@ -279,81 +281,235 @@ class SessionWriter:
             self._disk.close()
 
 
+MAX_STEP_SAMPLES = 100_000_000
+"""Samples per channel per step a session may hold (2.4 GB of raw volts); more is refused."""
+MAX_STATES = 100_000
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_NUMERIC_ATTRS = (
+    "range_v",
+    "field_t",
+    "frequency_hz",
+    "amplitude_t",
+    "periods",
+    "resolution_hz",
+    "step_deg",
+    "total_field_t",
+    "settle_s",
+)
+"""Step attributes the analysis reads as numbers: a session must give finite numbers there."""
+
+
+class _Damaged(Exception):
+    """A step group that cannot be read as a step (cut short, or not what fluxcal writes)."""
+
+
 def read_session(path: str | Path) -> SessionData:
     """Read a session file back: every step that has a status, and the results if present.
 
-    A step group that cannot be read (the writer died inside it) is left out and named in
-    ``damaged``; every step before it is returned whole.
+    A step group that cannot be read (the writer died inside it, or it is not what fluxcal
+    writes) is left out and named in ``damaged``; every other step is returned whole. Anything
+    else wrong with the file (not a regular file, not HDF5, not a session, links or data
+    outside the file) is a SessionError; the file's content never raises anything else.
     """
     path = Path(path)
-    if not path.exists():
-        raise SessionError(f"session file {path} does not exist; check the path.")
+    check_input_file(path, "session")
+    with path.open("rb") as f:
+        if f.read(len(_HDF5_SIGNATURE)) != _HDF5_SIGNATURE:
+            raise SessionError(
+                f"{path} is not an HDF5 file; give the session.h5 that fluxcal calibrate wrote."
+            )
     try:
         f = h5py.File(path, "r", locking=False)
-    except OSError as exc:
+    except Exception as exc:  # noqa: BLE001 - HDF5 raises many kinds for a damaged file
         raise SessionError(
             f"{path} is not a readable HDF5 session file ({exc}); "
             "give the session.h5 that fluxcal calibrate wrote."
         ) from None
     with f:
-        if f.attrs.get("schema") != SCHEMA:
+        try:
+            return _read_file(f, path)
+        except SessionError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a damaged or hostile file, whatever it raises
             raise SessionError(
-                f"{path} is not a fluxcal session (schema {f.attrs.get('schema')!r}, "
-                f"expected {SCHEMA!r})."
-            )
-        meta = {k: _attr(v) for k, v in f.attrs.items()}
-        data = SessionData(meta=meta)
-        for key in sorted(f.get("steps", {})):
-            try:
-                g = f["steps"][key]
-                record = _read_step(g)
-            except (KeyError, OSError, ValueError) as exc:
-                # A step the writer was in when it died (killed, disk full) may be cut short
-                # anywhere; the steps before it are whole. Keep going, and say what was lost.
-                data.damaged[key] = str(exc)
-                continue
-            data.steps[record.name] = record
-        if "results" in f and "calibration_json" in f["results"].attrs:
-            data.results = json.loads(f["results"].attrs["calibration_json"])
+                f"{path} is damaged ({type(exc).__name__}: {exc}); give the session.h5 that "
+                "fluxcal calibrate wrote."
+            ) from None
+
+
+def _read_file(f: h5py.File, path: Path) -> SessionData:
+    if _attr(f.attrs.get("schema")) != SCHEMA:
+        raise SessionError(
+            f"{path} is not a fluxcal session (schema {f.attrs.get('schema')!r}, "
+            f"expected {SCHEMA!r})."
+        )
+    meta = {k: _attr(v) for k, v in f.attrs.items()}
+    data = SessionData(meta=meta)
+    steps = f.get("steps")
+    if steps is not None and not isinstance(steps, h5py.Group):
+        raise SessionError(f"{path}: 'steps' is not a group; this is not a fluxcal session.")
+    for key in sorted(steps or {}):
+        _hard_link(steps, key, path)
+        try:
+            g = steps[key]
+            record = _read_step(g, path)
+        except SessionError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - _Damaged, or whatever HDF5 raised for it
+            # A step the writer was in when it died (killed, disk full) may be cut short
+            # anywhere; the other steps are whole. Keep going, and say what was left out.
+            data.damaged[key] = str(exc) or type(exc).__name__
+            continue
+        data.steps[record.name] = record
+    results = f.get("results")
+    if isinstance(results, h5py.Group) and "calibration_json" in results.attrs:
+        calibration = _json(results.attrs["calibration_json"])
+        if isinstance(calibration, dict):
+            data.results = calibration
+        else:
+            data.damaged["results"] = "calibration_json is not a JSON object"
     return data
 
 
-def _read_step(g: h5py.Group) -> StepRecord:
+def _hard_link(group: h5py.Group, key: str, path: Path) -> None:
+    """Refuse a soft or external link: a session never points at other files."""
+    link = group.get(key, getlink=True)
+    if not isinstance(link, h5py.HardLink):
+        raise SessionError(
+            f"{path}: {group.name}/{key} is a link to data outside the session file "
+            f"({type(link).__name__}); it is not read. Give the session.h5 fluxcal wrote."
+        )
+
+
+def _dataset(g: h5py.Group, name: str, path: Path) -> h5py.Dataset:
+    if name not in g:
+        raise _Damaged(f"no {name}")
+    _hard_link(g, name, path)
+    ds = g[name]
+    if not isinstance(ds, h5py.Dataset):
+        raise _Damaged(f"{name} is not a dataset")
+    if ds.external or ds.is_virtual:
+        raise SessionError(
+            f"{path}: {ds.name} keeps its data outside the session file (HDF5 external or "
+            "virtual storage); it is not read. Give the session.h5 fluxcal wrote."
+        )
+    return ds
+
+
+def _array(
+    g: h5py.Group, name: str, path: Path, ndim: int, kinds: str = "fiu", rows: int | None = None
+) -> np.ndarray:
+    ds = _dataset(g, name, path)
+    if ds.ndim != ndim or (rows is not None and ds.shape[0] != rows):
+        raise _Damaged(f"{name} has shape {ds.shape}")
+    if ds.dtype.kind not in kinds:
+        raise _Damaged(f"{name} holds {ds.dtype}, not numbers")
+    if ds.size > 3 * MAX_STEP_SAMPLES:
+        raise _Damaged(f"{name} holds {ds.size} values, more than a step can")
+    return np.asarray(ds[...])
+
+
+def _texts(g: h5py.Group, name: str, path: Path, count: int) -> list[str]:
+    ds = _dataset(g, name, path)
+    if ds.shape != (count,) or ds.dtype.kind != "S":
+        raise _Damaged(f"states/{name} is not {count} strings")
+    return [x.decode("utf-8", "replace") for x in ds[...]]
+
+
+def _number(value: Any, what: str) -> float:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.number):
+        raise _Damaged(f"{what} = {value!r} is not a number")
+    x = float(value)
+    if not math.isfinite(x):
+        raise _Damaged(f"{what} = {x} is not finite")
+    return x
+
+
+def _read_step(g: Any, path: Path) -> StepRecord:
+    if not isinstance(g, h5py.Group):
+        raise _Damaged("not a group")
+    name, status = _attr(g.attrs.get("name")), _attr(g.attrs.get("status"))
+    if not (isinstance(name, str) and 0 < len(name) <= 64 and isinstance(status, str)):
+        raise _Damaged("no step name or status")
+    rate_hz = _number(g.attrs.get("rate_hz"), "rate_hz")
+    if not rate_hz > 0:
+        raise _Damaged(f"rate_hz = {rate_hz} is not positive")
+    raw_v = _array(g, "raw_v", path, 2, rows=3).astype(np.float64)
+    n = raw_v.shape[1]
+    t_s = _array(g, "t_s", path, 1).astype(np.float64)
+    b_t = _array(g, "b_t", path, 2, rows=3).astype(np.float64)
+    if t_s.shape != (n,) or b_t.shape != (3, n):
+        raise _Damaged(f"raw_v, t_s and b_t disagree in length ({n}, {t_s.size}, {b_t.shape})")
+    attrs = _json(g.attrs.get("attrs_json", "{}"))
+    if not isinstance(attrs, dict):
+        raise _Damaged("attrs_json is not a JSON object")
+    for key in _NUMERIC_ATTRS:
+        if key in attrs:
+            _number(attrs[key], key)
+    lost = _number(g.attrs.get("lost_samples", 0), "lost_samples")
     record = StepRecord(
-        name=str(g.attrs["name"]),
-        rate_hz=float(g.attrs["rate_hz"]),
-        raw_v=np.asarray(g["raw_v"][...], dtype=np.float64),
-        t_s=np.asarray(g["t_s"][...], dtype=np.float64),
-        b_t=np.asarray(g["b_t"][...], dtype=np.float64),
-        status=str(g.attrs["status"]),
-        lost_samples=int(g.attrs.get("lost_samples", 0)),
-        attrs=json.loads(g.attrs.get("attrs_json", "{}")),
+        name=name,
+        rate_hz=rate_hz,
+        raw_v=raw_v,
+        t_s=t_s,
+        b_t=b_t,
+        status=status,
+        lost_samples=int(lost),
+        attrs=attrs,
     )
     if "states" in g:
+        _hard_link(g, "states", path)
         s = g["states"]
-        for k in range(s["start"].shape[0]):
+        if not isinstance(s, h5py.Group):
+            raise _Damaged("states is not a group")
+        start = _array(s, "start", path, 1, "iu")
+        k = start.shape[0]
+        if k > MAX_STATES:
+            raise _Damaged(f"{k} states")
+        stop = _array(s, "stop", path, 1, "iu", rows=k)
+        vectors = {
+            name: _array(s, name, path, 2, "f", rows=k).astype(np.float64)
+            for name in ("field_t", "setpoint_a", "readback_a")
+        }
+        if any(v.shape != (k, 3) for v in vectors.values()):
+            raise _Damaged("states' field_t, setpoint_a or readback_a are not (K, 3)")
+        angle = _array(s, "angle_deg", path, 1, "f", rows=k).astype(np.float64)
+        labels, sites, mounts = (_texts(s, x, path, k) for x in ("label", "site", "mount"))
+        if np.any(start < 0) or np.any(stop < start) or np.any(stop > n):
+            raise _Damaged(f"a state's window lies outside the step's {n} samples")
+        for i in range(k):
             record.states.append(
                 StateRecord(
-                    label=s["label"][k].decode(),
-                    start=int(s["start"][k]),
-                    stop=int(s["stop"][k]),
-                    field_t=np.array(s["field_t"][k], dtype=np.float64),
-                    setpoint_a=np.array(s["setpoint_a"][k], dtype=np.float64),
-                    readback_a=np.array(s["readback_a"][k], dtype=np.float64),
-                    angle_deg=float(s["angle_deg"][k]),
-                    site=s["site"][k].decode(),
-                    mount=s["mount"][k].decode(),
+                    label=labels[i],
+                    start=int(start[i]),
+                    stop=int(stop[i]),
+                    field_t=vectors["field_t"][i].copy(),
+                    setpoint_a=vectors["setpoint_a"][i].copy(),
+                    readback_a=vectors["readback_a"][i].copy(),
+                    angle_deg=float(angle[i]),
+                    site=sites[i],
+                    mount=mounts[i],
                 )
             )
     return record
 
 
+def _json(value: Any) -> Any:
+    """Decode a JSON attribute; what is not JSON is returned as None."""
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if not isinstance(value, str):
+        return None
+    try:
+        return json.loads(value)
+    except (json.JSONDecodeError, RecursionError):
+        return None
+
+
 def _attr(value: Any) -> Any:
     if isinstance(value, bytes):
-        value = value.decode()
+        value = value.decode("utf-8", "replace")
     if isinstance(value, str) and value[:1] in "{[":
-        try:
-            return json.loads(value)
-        except json.JSONDecodeError:
-            return value
+        decoded = _json(value)
+        return value if decoded is None else decoded
     return value
