@@ -79,6 +79,9 @@ class RateResult:
     latency_ms_p50: float
     latency_ms_p95: float
     latency_ms_max: float
+    latency_worst_read_ms: float
+    latency_worst_to_gui_ms: float
+    latency_worst_to_pixels_ms: float
     blocks_measured: int
     blocks_not_drawn: int
     gui_stall_ms_max: float
@@ -212,7 +215,16 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(ROOT))
 
     import numpy as np
-    from PySide6.QtCore import QElapsedTimer, QEvent, QEventLoop, QObject, QSettings, Qt, QTimer
+    from PySide6.QtCore import (
+        QElapsedTimer,
+        QEvent,
+        QEventLoop,
+        QObject,
+        QSettings,
+        Qt,
+        QTimer,
+        Slot,
+    )
     from PySide6.QtWidgets import QApplication
 
     import app.gui.workers as workers
@@ -296,6 +308,19 @@ def main(argv: list[str] | None = None) -> int:
                         QTimer.singleShot(0, frame_done)
                 return False
 
+        # when each chunk of samples had been appended on the GUI thread: a slot connected
+        # after the window's own, queued like it, runs right after it
+        arrivals: list[tuple[float, float]] = []  # (newest sample, bench s; wall s)
+
+        class ArrivalWatch(QObject):
+            @Slot(object, object, object)
+            def got(self, t: Any, v: Any, b: Any) -> None:
+                if len(t):
+                    arrivals.append((float(t[-1]), time.monotonic()))
+
+        arrival_watch = ArrivalWatch()
+        window.worker.samples.connect(arrival_watch.got)
+
         watch = PaintWatch()
         for g in (view.raw_graphics, view.field_graphics):
             g.viewport().installEventFilter(watch)
@@ -337,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
 
             profiler = cProfile.Profile()
 
+        worst_blocks: list[str] = []
         infos: list[Any] = []  # what bench_connected said last
         window.bench_connected.connect(infos.append)
         for rate in rates:
@@ -354,6 +380,7 @@ def main(argv: list[str] | None = None) -> int:
             spin(view.span_s + 1.0 if args.warmup is None else args.warmup)
 
             frames.clear()
+            arrivals.clear()
             lateness_ms.clear()
             sched.clear()
             last_sched[:] = read_sched()
@@ -405,10 +432,12 @@ def main(argv: list[str] | None = None) -> int:
             bench_cpu = sum(
                 v - threads0.get(k, 0.0) for k, v in threads1.items() if "fluxcal-bench" in k
             )
-            latencies = _latencies_ms(blocks, frames_all, offset_s, wall0, wall1)
+            parts = _latencies_ms(blocks, list(arrivals), frames_all, offset_s, wall0, wall1)
+            latencies = [p[0] for p in parts]
             drawn = np.asarray([x for x in latencies if math.isfinite(x)])
             if drawn.size == 0:
                 drawn = np.asarray([math.inf])
+            worst_parts = max(parts, key=lambda p: p[0]) if parts else (math.inf,) * 4
             fps = len(frames_measured) / wall
             dropped = lost + (read - received)
             sustained = dropped == 0 and behind_s < KEEPS_UP_S
@@ -425,6 +454,9 @@ def main(argv: list[str] | None = None) -> int:
                 latency_ms_p50=float(np.percentile(drawn, 50)),
                 latency_ms_p95=float(np.percentile(drawn, 95)),
                 latency_ms_max=float(drawn.max()),
+                latency_worst_read_ms=worst_parts[1],
+                latency_worst_to_gui_ms=worst_parts[2],
+                latency_worst_to_pixels_ms=worst_parts[3],
                 blocks_measured=len(latencies),
                 blocks_not_drawn=sum(1 for x in latencies if not math.isfinite(x)),
                 gui_stall_ms_max=float(lateness.max()),
@@ -449,6 +481,12 @@ def main(argv: list[str] | None = None) -> int:
             )
             results.append(r)
             print(_row(r), file=sys.stderr if args.json else sys.stdout, flush=True)
+            worst_blocks.append(
+                f"{rate:,.0f} S/s: worst block {r.latency_ms_max:.0f} ms = DAQ read "
+                f"{r.latency_worst_read_ms:.1f} + to the GUI thread {r.latency_worst_to_gui_ms:.1f}"
+                f" + appended to painted {r.latency_worst_to_pixels_ms:.1f} ms; GUI thread "
+                f"waited {r.gui_waiting_for_core_percent:.1f} % of the time for a core"
+            )
 
         window.close()
         closing = QEventLoop()
@@ -473,6 +511,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     for line in table(results):
         print(line, file=out)
+    for line in worst_blocks:
+        print(line, file=out)
     summary = _summary(results)
     summary["load_average"] = list(load)
     print(
@@ -487,24 +527,39 @@ def main(argv: list[str] | None = None) -> int:
 
 def _latencies_ms(
     blocks: list[tuple[float, float, int]],
+    arrivals: list[tuple[float, float]],
     frames: list[tuple[float, float]],
     offset_s: float,
     wall0: float,
     wall1: float,
-) -> list[float]:
-    """Return per block read in [wall0, wall1): ms from its last sample to its first frame."""
-    drawn_t = [f[0] for f in frames]
-    out: list[float] = []
-    j = 0
+) -> list[tuple[float, float, float, float]]:
+    """Return per block read in [wall0, wall1): ms from its last sample to its first frame.
+
+    Each entry is (total, until the read returned, then until the GUI thread had appended
+    it, then until the frame holding it was painted); inf when no frame held it.
+    """
+    out: list[tuple[float, float, float, float]] = []
+    j = a = 0
     for last_s, read_wall, _ in blocks:
         if not wall0 <= read_wall < wall1:
             continue
-        while j < len(drawn_t) and drawn_t[j] < last_s - 1e-9:
+        while j < len(frames) and frames[j][0] < last_s - 1e-9:
             j += 1
-        if j == len(drawn_t):
-            out.append(math.inf)
+        while a < len(arrivals) and arrivals[a][0] < last_s - 1e-9:
+            a += 1
+        acquired = last_s + offset_s
+        if j == len(frames) or a == len(arrivals):
+            out.append((math.inf, math.inf, math.inf, math.inf))
             continue
-        out.append(1e3 * (frames[j][1] - (last_s + offset_s)))
+        painted, appended = frames[j][1], arrivals[a][1]
+        out.append(
+            (
+                1e3 * (painted - acquired),
+                1e3 * (read_wall - acquired),
+                1e3 * (appended - read_wall),
+                1e3 * (painted - appended),
+            )
+        )
     return out
 
 
