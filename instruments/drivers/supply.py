@@ -20,6 +20,7 @@ from typing import Protocol, Self
 
 import numpy as np
 
+from instruments.benchfile import HARD_MAX_CURRENT_A, HARD_MAX_SLEW_A_PER_S
 from instruments.errors import CoilLimitError, ConfigError, InstrumentError, ReadbackError
 from instruments.interfaces import Clock, Float64Array
 from instruments.sim.clock import WallClock
@@ -136,6 +137,17 @@ class ThreeAxisSupply:
         self._axes = tuple(axes)
         self._max_current_a = _check_positive("max_current_a", max_current_a)
         self._max_slew = _check_positive("max_slew_a_per_s", max_slew_a_per_s)
+        # the same ceiling as the bench file's, for a driver built in code
+        if self._max_current_a > HARD_MAX_CURRENT_A:
+            raise ConfigError(
+                f"{name}: max_current_a = {max_current_a} A is above fluxcal's ceiling "
+                f"{HARD_MAX_CURRENT_A} A; no file or option can raise it."
+            )
+        if self._max_slew > HARD_MAX_SLEW_A_PER_S:
+            raise ConfigError(
+                f"{name}: max_slew_a_per_s = {max_slew_a_per_s} A/s is above fluxcal's ceiling "
+                f"{HARD_MAX_SLEW_A_PER_S} A/s; no file or option can raise it."
+            )
         self._tolerance_a = _check_positive("readback_tolerance_a", readback_tolerance_a)
         self._settle_s = _check_positive("settle_s", settle_s)
         self._readback_timeout_s = _check_positive("readback_timeout_s", readback_timeout_s)

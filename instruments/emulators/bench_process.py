@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from instruments.benchfile import HARD_MAX_CURRENT_A
 from instruments.emulators.scpi_servers import FaultSettings
 from instruments.errors import ConfigError
 from instruments.sim.bench import FAULTS, VirtualBench
@@ -126,7 +127,8 @@ def bench_file_text(
         f"driver = {json.dumps(coil_driver)}\n"
         f"links = [{links}]\n"
         f"constant_t_per_a = [{k}]  # as the coil's certificate states them (3 figures)\n"
-        f"max_current_a = {max_current_a:g}\n\n"
+        # the supply's rating, within the software ceiling a bench file may not exceed
+        f"max_current_a = {min(max_current_a, HARD_MAX_CURRENT_A):g}\n\n"
         "[turntable]\n"
         'driver = "bench"\n'
         f"link = {json.dumps(turntable_url)}\n"
