@@ -130,8 +130,14 @@ def calibrate(
     printer = ConsolePrinter(quiet)
     # the guardian switches the coils off should this process die without its finally blocks
     with (
-        coil_guardian(config, out / "guardian.log"),
-        open_bench(config, scenario=scenario, speed=speed, prompt=console_prompt) as b,
+        coil_guardian(config, out / "guardian.log") as guard,
+        open_bench(
+            config,
+            scenario=scenario,
+            speed=speed,
+            prompt=console_prompt,
+            on_daq_session=guard.daq_session,
+        ) as b,
     ):
         with SessionWriter(out / "session.h5", session_meta(proc, b.meta())) as session:
             with abort_on_signals(abort):
@@ -267,12 +273,16 @@ def monitor(
     cal = load_calibration(Path(calibration_path))[0] if calibration_path else None
     config = resolve_bench(bench)
     # a live view of a simulated bench is only useful in real time
-    with open_bench(
-        config,
-        scenario=scenario,
-        speed=1.0 if speed is None and config.simulated else speed,
-        prompt=console_prompt,
-    ) as b:
+    with (
+        coil_guardian(config) as guard,
+        open_bench(
+            config,
+            scenario=scenario,
+            speed=1.0 if speed is None and config.simulated else speed,
+            prompt=console_prompt,
+            on_daq_session=guard.daq_session,
+        ) as b,
+    ):
         live = LiveField(cal)
         if config.turntable.driver == "sim":
             # the virtual sensor starts inside the shielded coil; monitor it in the Earth's field

@@ -85,11 +85,16 @@ def open_bench(
     scenario: str | Path | None = None,
     speed: float | None = None,
     prompt: Prompt | None = None,
+    on_daq_session: Callable[[str], None] | None = None,
 ) -> Bench:
-    """Open every instrument of ``config``; on any failure, close what was opened and raise."""
+    """Open every instrument of ``config``; on any failure, close what was opened and raise.
+
+    ``on_daq_session`` hears the name of each task made on an NI gRPC Device Server (the
+    guardian clears them should this process die).
+    """
     opened: list[Any] = []
     try:
-        return _open(config, scenario, speed, prompt, opened)
+        return _open(config, scenario, speed, prompt, opened, on_daq_session)
     except BaseException:
         for inst in reversed(opened):
             with contextlib.suppress(Exception):
@@ -103,6 +108,7 @@ def _open(
     speed: float | None,
     prompt: Prompt | None,
     opened: list[Any],
+    on_daq_session: Callable[[str], None] | None = None,
 ) -> Bench:
     from instruments.sim.clock import WallClock
 
@@ -140,6 +146,7 @@ def _open(
             rate_hz=config.daq.rate_hz,
             ao_channels=config.daq.ao_channels,
             clock=wall,
+            on_session=on_daq_session,
         )
     opened.append(daq)
 

@@ -1,5 +1,9 @@
 """A watchdog process that switches the coils off if the process driving them dies.
 
+It also clears the dead process's DAQ tasks on an NI gRPC Device Server: the server keeps a
+task whose client died, holding the device (DAQmx -50103), so without that no run could start
+again until the server was restarted.
+
 ``safe_off`` runs in ``finally`` on every abort, error and exit, but nothing runs in a process
 killed with SIGKILL (or by the kernel's OOM killer, or a crash in a C library): its coils stay
 energised at whatever field they held. The guardian closes that gap. ``coil_guardian(config)``
@@ -10,7 +14,8 @@ bench file's coil section on a pipe and then waits for that pipe to end:
   exits without touching anything;
 - the pipe ends without ``done``: the parent is gone (the kernel closes a dead process's pipes at
   once), so the guardian opens the coil supply's links itself and runs ``safe_off`` (ramp to
-  zero at the slew limit, outputs off, retrying a link that comes back), then exits.
+  zero at the slew limit, outputs off, retrying a link that comes back), then clears the DAQ
+  tasks the parent named on the pipe (``daq-session NAME`` lines), then exits.
 
 It runs in its own session, so a Ctrl+C meant for the parent (an orderly abort) does not stop
 it, and it never opens a link while the parent lives (serial ports are exclusive). The
@@ -33,6 +38,7 @@ from instruments.benchfile import BenchConfig, parse_bench
 from instruments.errors import ConfigError, InstrumentError
 
 DONE = "done"
+DAQ_SESSION = "daq-session "
 STOP_TIMEOUT_S = 10.0
 """How long the parent waits for an idle guardian to exit after ``done``."""
 
@@ -73,6 +79,39 @@ def make_coils_safe(config: BenchConfig) -> None:
                 link.close()
 
 
+def release_daq_sessions(config: BenchConfig, names: list[str]) -> list[str]:
+    """Clear the named tasks on the bench's NI gRPC Device Server; return what failed."""
+    if config.daq.driver != "nidaqmx" or not config.daq.grpc or not names:
+        return []
+    import grpc
+    import nidaqmx
+
+    failures = []
+    channel = grpc.insecure_channel(config.daq.grpc)
+    try:
+        for name in names:
+            options = nidaqmx.GrpcSessionOptions(
+                grpc_channel=channel,
+                session_name=name,
+                initialization_behavior=nidaqmx.SessionInitializationBehavior.ATTACH_TO_SERVER_SESSION,
+            )
+            try:
+                nidaqmx.Task(name, grpc_options=options).close()
+            except (nidaqmx.errors.Error, nidaqmx.errors.RpcError) as exc:
+                # cleared already (the parent got that far), or the server is gone
+                failures.append(f"{name}: {str(exc).strip().splitlines()[0]}")
+    finally:
+        channel.close()
+    return failures
+
+
+def guards(config: BenchConfig) -> bool:
+    """True when ``config`` has something the guardian must make safe after a crash."""
+    return config.coil.driver != "sim" or (
+        config.daq.driver == "nidaqmx" and config.daq.grpc is not None
+    )
+
+
 def run_guardian(stdin: TextIO, log: TextIO) -> int:
     """Serve as the guardian: read the bench from ``stdin``, wait for its end; return the code."""
     try:
@@ -83,28 +122,41 @@ def run_guardian(stdin: TextIO, log: TextIO) -> int:
         print(f"fluxcal guardian: bad input ({exc}); not guarding.", file=log, flush=True)
         return 2
     # import the drivers now, so that nothing slow stands between the parent's death and safe_off
+    import nidaqmx  # noqa: F401
+
     import instruments.drivers.kepco
     import instruments.drivers.triaxis  # noqa: F401
 
     last = ""
+    sessions: list[str] = []
     for line in stdin:
         last = line.strip()
+        if last.startswith(DAQ_SESSION):
+            sessions.append(last[len(DAQ_SESSION) :])
     if last == DONE:
         return 0
     started = dt.datetime.now(dt.UTC)
-    try:
-        make_coils_safe(config)
-    except (InstrumentError, OSError) as exc:
-        _note(log, log_path, f"the process driving the coils died; COILS MAY BE ON: {exc}")
-        return 3
-    took_s = (dt.datetime.now(dt.UTC) - started).total_seconds()
-    _note(
-        log,
-        log_path,
-        f"the process driving the coils died; they were ramped to zero and switched off "
-        f"({took_s:.2f} s).",
-    )
-    return 0
+    code = 0
+    if config.coil.driver != "sim":
+        try:
+            make_coils_safe(config)
+        except (InstrumentError, OSError) as exc:
+            _note(log, log_path, f"the process driving the coils died; COILS MAY BE ON: {exc}")
+            code = 3
+        else:
+            took_s = (dt.datetime.now(dt.UTC) - started).total_seconds()
+            _note(
+                log,
+                log_path,
+                f"the process driving the coils died; they were ramped to zero and switched off "
+                f"({took_s:.2f} s).",
+            )
+    failed = release_daq_sessions(config, sessions)
+    if sessions:
+        cleared = len(sessions) - len(failed)
+        note = f"cleared {cleared} of its {len(sessions)} DAQ task(s) on {config.daq.grpc}"
+        _note(log, log_path, note + (f" ({'; '.join(failed)})" if failed else "") + ".")
+    return code
 
 
 def _note(log: TextIO, log_path: Path | None, message: str) -> None:
@@ -115,11 +167,27 @@ def _note(log: TextIO, log_path: Path | None, message: str) -> None:
             f.write(f"{stamp} {message}\n")
 
 
+class Guard:
+    """The parent's end of the pipe: names DAQ tasks for the guardian to clear after a crash."""
+
+    def __init__(self, pipe: TextIO | None) -> None:
+        self._pipe = pipe
+
+    def daq_session(self, name: str) -> None:
+        """Tell the guardian about a DAQ task on the gRPC server (``open_bench`` calls it)."""
+        if self._pipe is not None and "\n" not in name:
+            self._pipe.write(DAQ_SESSION + name + "\n")
+            self._pipe.flush()
+
+
 @contextlib.contextmanager
-def coil_guardian(config: BenchConfig, log_path: Path | None = None) -> Iterator[None]:
-    """Guard the coils of ``config`` while the block runs (no-op for a simulated coil)."""
-    if config.coil.driver == "sim":
-        yield
+def coil_guardian(config: BenchConfig, log_path: Path | None = None) -> Iterator[Guard]:
+    """Guard the coils (and gRPC DAQ tasks) of ``config`` while the block runs.
+
+    A no-op for a bench with nothing to guard (a simulated coil and no gRPC DAQ).
+    """
+    if not guards(config):
+        yield Guard(None)
         return
     try:
         proc = subprocess.Popen(
@@ -136,7 +204,7 @@ def coil_guardian(config: BenchConfig, log_path: Path | None = None) -> Iterator
     proc.stdin.write(json.dumps(header) + "\n")
     proc.stdin.flush()
     try:
-        yield
+        yield Guard(proc.stdin)
     finally:
         try:
             proc.stdin.write(DONE + "\n")

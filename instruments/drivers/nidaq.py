@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any, Literal, NoReturn
 
 import grpc
@@ -88,10 +89,15 @@ class NiDaqmxLink:
 
     Args:
         grpc_address: ``host:port`` of an NI gRPC Device Server; None uses the local driver.
+        on_session: called with the name of every task created on a gRPC server (a server
+            keeps a task whose client died; whoever knows its name can clear it).
     """
 
-    def __init__(self, grpc_address: str | None = None) -> None:
+    def __init__(
+        self, grpc_address: str | None = None, on_session: Callable[[str], None] | None = None
+    ) -> None:
         self.grpc_address = grpc_address
+        self._on_session = on_session
         self._channel: grpc.Channel | None = None
         if grpc_address is not None:
             if not grpc_address or ":" not in grpc_address:
@@ -124,6 +130,8 @@ class NiDaqmxLink:
             raise DaqError(f"the link to {self.describe()} is closed; create a new NiDaq.")
         # A unique name: with a shared session name a second task would attach to the first.
         name = f"fluxcal-{role}-{uuid.uuid4().hex[:8]}"
+        if self._channel is not None and self._on_session is not None:
+            self._on_session(name)  # before it exists: a death right after leaves no orphan
         return nidaqmx.Task(name, grpc_options=self._options(name))
 
     def device(self, name: str) -> nidaqmx.system.Device:
@@ -199,6 +207,7 @@ class NiDaq:
         ao_range_v: AO output range, +/- volts.
         clock: the time base for sample timestamps (default: the host's monotonic clock).
         link: an open NiDaqmxLink; built from ``grpc_address`` when None.
+        on_session: see ``NiDaqmxLink`` (used when ``link`` is None).
     """
 
     def __init__(
@@ -217,6 +226,7 @@ class NiDaq:
         ao_range_v: float = 10.0,
         clock: Clock | None = None,
         link: NiDaqmxLink | None = None,
+        on_session: Callable[[str], None] | None = None,
     ) -> None:
         if not device or "/" in device:
             raise ConfigError(f"device = {device!r} must be an NI device name such as 'Dev1'.")
@@ -240,7 +250,7 @@ class NiDaq:
         self._ao_range_v = float(ao_range_v)
         self._buffer_s = float(buffer_s)
         self._clock: Clock = clock if clock is not None else _MonotonicClock()
-        self._link = link if link is not None else NiDaqmxLink(grpc_address)
+        self._link = link if link is not None else NiDaqmxLink(grpc_address, on_session)
         self._where = self._link.describe()
 
         self._defaults: dict[str, Any] = {

@@ -120,3 +120,33 @@ def test_guardian_runs_as_a_module() -> None:
         timeout=60,
     )
     assert result.returncode == 2 and "bad input" in result.stderr
+
+
+def test_a_dead_parents_daq_task_is_cleared_from_the_grpc_server() -> None:
+    from instruments.drivers.nidaq import NiDaq
+    from instruments.emulators.nidaq_grpc import serve_nidaqmx
+    from instruments.errors import DaqBusyError
+
+    bench = VirtualBench(load_scenario())
+    server, _ = serve_nidaqmx(bench)
+    named: list[str] = []
+    try:
+        config = parse_bench({"daq": {"driver": "nidaqmx", "grpc": server.address}}, "test")
+        dead = NiDaq(grpc_address=server.address, on_session=named.append)
+        dead.configure(rate_hz=1000.0, range_v=1.0)
+        dead.start()  # the task holds the AI subsystem; then its process dies
+        other = NiDaq(grpc_address=server.address)
+        other.configure(rate_hz=1000.0, range_v=1.0)
+        with pytest.raises(DaqBusyError):
+            other.start()
+        pipe = header(config) + "\n" + "".join(f"daq-session {n}\n" for n in named)
+        log = io.StringIO()
+        assert run_guardian(io.StringIO(pipe), log) == 0
+        assert f"cleared 1 of its 1 DAQ task(s) on {server.address}" in log.getvalue()
+        other.start()  # the device is free again
+        assert other.read(10).n == 10
+        other.close()
+        dead._link.close()
+    finally:
+        server.stop()
+    assert len(named) == 1 and named[0].startswith("fluxcal-ai-")
