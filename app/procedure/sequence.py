@@ -170,7 +170,7 @@ class Sequence:
             self._log("info", f"{role}: {inst.identify()}")
         for err in b.coil.clear_errors():
             self._log("warning", f"coil supply had a queued error, now cleared: {err}")
-        b.turntable.set_orientation(0.0, site="coil", mount="upright")
+        self._orient(0.0, "coil", "upright")
         b.coil.ramp_to(np.zeros(3))
         b.coil.set_output(True)
         rec = self._begin("connect")
@@ -199,7 +199,7 @@ class Sequence:
 
     def _step_orientations(self) -> None:
         cfg, ref = self.procedure.orientations, self.procedure.reference
-        coil, table = self.bench.coil, self.bench.turntable
+        coil = self.bench.coil
         coil.set_output(True)
         rec = self._begin("orientations")
         rec.attrs["field_t"] = ref.field_t
@@ -207,7 +207,7 @@ class Sequence:
         n = len(cfg.orientations) * len(axes)
         for i, (angle, mount) in enumerate(cfg.orientations):
             coil.ramp_to(np.zeros(3))
-            table.set_orientation(angle, site="coil", mount=mount)  # type: ignore[arg-type]
+            self._orient(angle, "coil", mount)
             for j, (label, d) in enumerate(axes):
                 k = i * len(axes) + j
                 self._hold(
@@ -221,12 +221,12 @@ class Sequence:
                 )
                 rec.states[-1].mount = mount
         coil.ramp_to(np.zeros(3))
-        table.set_orientation(0.0, site="coil", mount="upright")
+        self._orient(0.0, "coil", "upright")
         self._end(rec)
 
     def _step_rotations(self) -> None:
         cfg = self.procedure.rotations
-        coil, table = self.bench.coil, self.bench.turntable
+        coil = self.bench.coil
         coil.ramp_to(np.zeros(3))
         coil.set_output(False)
         rec = self._begin("rotations")
@@ -235,7 +235,7 @@ class Sequence:
         n = len(angles) * len(cfg.mounts)
         for i, mount in enumerate(cfg.mounts):
             for j, angle in enumerate(angles):
-                table.set_orientation(angle, site="earth", mount=mount)  # type: ignore[arg-type]
+                self._orient(angle, "earth", mount)
                 self._hold(
                     rec,
                     f"{angle:g}/{mount}",
@@ -247,7 +247,7 @@ class Sequence:
                 )
                 rec.states[-1].site = "earth"
                 rec.states[-1].mount = mount
-        table.set_orientation(0.0, site="earth", mount="upright")
+        self._orient(0.0, "earth", "upright")
         self._end(rec)
 
     def _step_sweep(self) -> None:
@@ -369,14 +369,14 @@ class Sequence:
 
     def _step_azimuth(self) -> None:
         cfg = self.procedure.azimuth
-        coil, table = self.bench.coil, self.bench.turntable
+        coil = self.bench.coil
         coil.ramp_to(np.zeros(3))
         coil.set_output(False)
         rec = self._begin("azimuth")
         rec.attrs["step_deg"] = cfg.step_deg
         angles = cfg.angles_deg()
         for k, angle in enumerate(angles):
-            table.set_orientation(angle, site="earth", mount="upright")
+            self._orient(angle, "earth", "upright")
             self._hold(
                 rec, f"{angle:g}deg", None, cfg.average_s, cfg.settle_s, k / len(angles), angle
             )
@@ -384,6 +384,22 @@ class Sequence:
         self._end(rec)
 
     # ---------------------------------------------------------------- helpers
+    def _orient(self, angle_deg: float, site: str, mount: str) -> None:
+        """Move the sensor with the acquisition paused.
+
+        A manual stage waits for the operator as long as they take; a DAQ left running would
+        overflow its buffer meanwhile. Nothing recorded during a move is averaged anyway: the
+        next state settles on fresh samples.
+        """
+        daq = self.bench.daq
+        if self._daq_running:
+            daq.stop()
+        self.bench.turntable.set_orientation(angle_deg, site=site, mount=mount)  # type: ignore[arg-type]
+        if self._daq_running:
+            daq.start()
+
+    _daq_running = False
+
     def _fields_used(self) -> dict[str, float]:
         """Return the largest field each enabled step applies or meets, tesla."""
         cfg = self.procedure
@@ -434,6 +450,7 @@ class Sequence:
             block_size=max(1, round(d.rate_hz * d.block_s)),
         )
         self.bench.daq.start()
+        self._daq_running = True
         self._log(
             "info", f"DAQ at {self.bench.daq.rate_hz:g} Hz, range +/-{self.bench.daq.range_v:g} V"
         )

@@ -333,3 +333,36 @@ def test_a_rotation_method_without_the_total_field_says_what_to_enter(tmp_path):
     assert result.status == "failed"
     assert "total_field_t" in str(result.error)
     assert coils_safe(r)
+
+
+class SlowOperatorTurntable:
+    """The simulated stage, turned by an operator who takes 10 s per move (bench time)."""
+
+    def __init__(self, inner, clock) -> None:
+        self._inner, self._clock = inner, clock
+
+    def identify(self) -> str:
+        return "manual stage (test)"
+
+    def set_orientation(self, angle_deg, *, site="coil", mount="upright") -> None:
+        self._clock.sleep(10.0)  # longer than the DAQ's 5 s buffer
+        self._inner.set_orientation(angle_deg, site=site, mount=mount)
+
+    def orientation(self):
+        return self._inner.orientation()
+
+    def close(self) -> None:
+        self._inner.close()
+
+
+def test_a_slow_operator_does_not_overflow_the_daq(tmp_path):
+    from dataclasses import replace
+
+    r = rig()
+    r.bench.turntable = SlowOperatorTurntable(r.sim.turntable, r.sim.clock)
+    p = SHORT.with_steps(["reference", "azimuth"])
+    p = replace(p, azimuth=replace(p.azimuth, step_deg=90.0))
+    result = run(r, tmp_path, procedure=p)
+    assert result.status == "complete", result.error
+    assert all(rec.lost_samples == 0 for rec in result.records.values())
+    assert result.calibration["azimuth"]["heading_error_deg"]["after"] < 0.01
