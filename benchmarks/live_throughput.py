@@ -23,7 +23,11 @@ Per rate it reports:
 - CPU: process CPU time over wall time (100 % = one core), and split by thread: the GUI thread,
   the bench thread, and of the bench thread the part spent inside ``Daq.read``, which on the
   virtual bench is the simulator computing its samples (a real DAQ's driver costs far less);
-- GUI stall: the largest lateness of a ``--probe-ms`` single-shot timer on the GUI thread;
+  The worst block is split into: until ``read`` returned, until the GUI thread had appended
+  it, and until its frame was painted;
+- GUI stall: the largest lateness of a ``--probe-ms`` single-shot timer on the GUI thread,
+  split by the thread's schedstat into time on a CPU (the app's own work) and time runnable
+  but waiting for a core (other threads or processes held both cores);
 - behind: how far the newest sample in the ring buffer lags the bench clock at the end (a
   pipeline that does not keep up grows this even while the DAQ's 5 s buffer hides losses).
 
@@ -32,10 +36,12 @@ Targets (issue 7): 250 kS/s sustained, >= 30 fps, latency < 50 ms (maximum over 
 GUI thread never blocked > 50 ms.
 
     .venv/bin/python benchmarks/live_throughput.py [--rates 3000,30000,100000,250000]
-        [--seconds 5] [--calibration calibration.json] [--json] [--profile out.prof]
+        [--seconds 5] [--span 60] [--calibration calibration.json] [--json]
+        [--profile out.prof] [--screenshots DIR]
 
 Without ``--calibration`` it first runs ``fluxcal calibrate --bench sim`` with the quick
-procedure into a temporary folder and monitors with that calibration.
+procedure into a temporary folder and monitors with that calibration. docs/performance.md
+has the figures of this machine.
 """
 
 from __future__ import annotations
