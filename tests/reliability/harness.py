@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -51,6 +52,7 @@ average_s = 1.0
 
 [sweep]
 frequency_hz = 0.5
+amplitude_t = 50e-6     # 2 pi f A = 1.6 A/s: within the supply's 2 A/s slew limit
 periods = 2.0
 axes = ["x"]
 
@@ -228,6 +230,7 @@ class Run:
     ended_s: float
     trace: Trace
     killed_s: float | None = None
+    marked_s: float | None = None
 
     @property
     def message(self) -> str:
@@ -242,11 +245,13 @@ def run_fluxcal(
     *,
     timeout_s: float = 120.0,
     kill_when: Callable[[dict[str, Any]], bool] | None = None,
+    mark_when: Callable[[], bool] | None = None,
     wait_safe_s: float = SAFE_WAIT_S,
 ) -> Run:
     """Run ``fluxcal ARGS``, sampling the bench's state; kill it (SIGKILL) when ``kill_when``.
 
-    After the command has gone, sampling goes on until the coils are safe (or ``wait_safe_s``).
+    ``mark_when`` is polled as often; the first time it is true is ``Run.marked_s``. After
+    the command has gone, sampling goes on until the coils are safe (or ``wait_safe_s``).
     """
     argv = fluxcal_argv(*args)
     trace = Trace()
@@ -259,12 +264,14 @@ def run_fluxcal(
         env=child_env(),
         cwd=REPO,
     )
-    killed = None
+    killed = marked = None
     try:
         with _drained(proc) as output:
             while proc.poll() is None:
                 state = bench.state() if bench is not None else None
                 now = time.monotonic()
+                if marked is None and mark_when is not None and mark_when():
+                    marked = now
                 if state is not None:
                     trace.samples.append(Sample(now, state))
                     if killed is None and kill_when is not None and kill_when(state):
@@ -289,7 +296,9 @@ def run_fluxcal(
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    return Run(argv, proc.returncode, output.stdout, output.stderr, started, ended, trace, killed)
+    return Run(
+        argv, proc.returncode, output.stdout, output.stderr, started, ended, trace, killed, marked
+    )
 
 
 @dataclass
@@ -324,4 +333,333 @@ def _drained(proc: subprocess.Popen[str]) -> Iterator[_Output]:
             proc.kill()
         proc.wait()
         for t in threads:
-            t.join(timeout=10)
+            t.join(timeout=30)
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+# --- the fault scenarios ----------------------------------------------------------------------
+
+ENERGISED_A = 0.3
+"""A coil current above this means a reference field is being held (0.5 A for 50 uT)."""
+
+
+def energised(state: dict[str, Any]) -> bool:
+    """True while some coil carries a reference-step current with its output on."""
+    return (
+        any(state.get("output_on", []))
+        and max(abs(float(c)) for c in state.get("currents_a", [0.0])) > ENERGISED_A
+    )
+
+
+@dataclass(frozen=True)
+class FaultCase:
+    """One fault, how to provoke it, and what fluxcal must do about it.
+
+    Attributes:
+        key: a short identifier (test ids, table rows).
+        fault: what happens, in words (the table's first column).
+        command: "calibrate" or "monitor".
+        bench_faults: ``fluxcal bench --fault`` entries.
+        steps: the calibration's steps (connect always runs).
+        kill_mid_step: SIGKILL the client while it holds a reference field.
+        small_disk_bytes: write the run onto a tmpfs of this size (None: the normal disk).
+        exit_codes: the exit codes that are a correct answer.
+        message_words: words the error output must contain (the cause and the fix).
+        safe_within_s: the bound on the time from the fault to the coils at zero and off.
+        fresh_bench_for_restart: the fault stays on the bench (a saturated sensor): the restart
+            runs on a new bench, as after the operator fixed it.
+        speed: the bench clock, times real time.
+    """
+
+    key: str
+    fault: str
+    command: str = "calibrate"
+    bench_faults: tuple[str, ...] = ()
+    steps: str = "reference"
+    kill_mid_step: bool = False
+    small_disk_bytes: int | None = None
+    exit_codes: tuple[int, ...] = (3,)
+    message_words: tuple[str, ...] = ()
+    safe_within_s: float = 15.0
+    fresh_bench_for_restart: bool = False
+    speed: float = 1.0
+
+    def episode_s(self) -> float:
+        """Return how long the first fault's episode lasts, wall seconds (0: not given)."""
+        spec = self.bench_faults[0] if self.bench_faults else ""
+        return float(spec.rpartition(":")[2]) if ":" in spec else 0.0
+
+    def fault_name(self) -> str | None:
+        """Return the first injected fault's name (None for a kill or a full disk)."""
+        return self.bench_faults[0].split("@")[0].split(":")[0] if self.bench_faults else None
+
+
+CASES: tuple[FaultCase, ...] = (
+    FaultCase(
+        "link-drop",
+        "coil serial link dropped for 3 s mid reference step, then back",
+        bench_faults=("coil-link-drop@4:3",),
+        exit_codes=(0, 3),
+        message_words=("link", "Check the cable"),
+    ),
+    FaultCase(
+        "garbage",
+        "garbled (non-ASCII) replies from the coil supply mid reference step",
+        bench_faults=("coil-garbage@4",),
+        message_words=("garbled reply", "baud rate"),
+    ),
+    FaultCase(
+        "partial",
+        "replies cut short (no terminator) mid reference step",
+        bench_faults=("coil-partial@4",),
+        message_words=("partial reply", "terminators"),
+        # each cut reply costs a read timeout and a quiet period, axis after axis
+        safe_within_s=20.0,
+    ),
+    FaultCase(
+        "late",
+        "replies 1.5 s late for 3 s mid reference step",
+        bench_faults=("coil-slow@4",),
+        message_words=("no reply", "within", "Check that the instrument is on"),
+    ),
+    FaultCase(
+        "device-error",
+        "a device error (-300) in the supply's error queue",
+        bench_faults=("coil-error@4",),
+        message_words=("-300", "Device-specific error", "Check the value"),
+    ),
+    FaultCase(
+        "stuck",
+        "the coil does not reach its setpoint (output slews at 0.01 A/s for 10 s)",
+        bench_faults=("coil-stuck@4:10",),
+        message_words=("against the setpoint", "Check the coil wiring"),
+    ),
+    FaultCase(
+        "daq-overflow",
+        "DAQ buffer overflow (-200279) mid reference step",
+        bench_faults=("daq-overflow@4",),
+        message_words=("-200279", "overwritten", "buffer_s"),
+    ),
+    FaultCase(
+        "daq-timeout",
+        "DAQ read timeout (-200284): the device stops delivering for 15 s",
+        bench_faults=("daq-stall@4:15",),
+        message_words=("-200284", "longer timeout_s"),
+        safe_within_s=20.0,
+    ),
+    FaultCase(
+        "saturation",
+        "sensor saturation during the sweep",
+        bench_faults=("sensor-saturation@16",),
+        steps="reference,sweep",
+        exit_codes=(4,),
+        message_words=("no saturation", "saturated", "lower the fields"),
+        fresh_bench_for_restart=True,
+    ),
+    FaultCase(
+        "sigkill",
+        "calibrate killed (SIGKILL) while it holds a reference field",
+        kill_mid_step=True,
+        exit_codes=(-9,),
+        message_words=("guardian", "ramped to zero and switched off"),
+        safe_within_s=5.0,
+    ),
+    FaultCase(
+        "disk-full",
+        "the disk holding the session fills up mid reference step (800 kB tmpfs)",
+        small_disk_bytes=800_000,
+        exit_codes=(2,),
+        message_words=("the disk is full", "Free space", "kept"),
+    ),
+    FaultCase(
+        "monitor-overflow",
+        "fluxcal monitor: DAQ buffer overflow (-200279)",
+        command="monitor",
+        bench_faults=("daq-overflow@2",),
+        exit_codes=(0,),
+        message_words=("-200279", "Continuing"),
+    ),
+    FaultCase(
+        "monitor-timeout",
+        "fluxcal monitor: DAQ read timeout (-200284), the device silent for 12 s",
+        command="monitor",
+        bench_faults=("daq-stall@2:12",),
+        exit_codes=(0,),
+        message_words=("-200284", "Continuing"),
+    ),
+)
+CASES_BY_KEY = {c.key: c for c in CASES}
+
+
+@dataclass
+class Outcome:
+    """What happened in one fault case, and which of fluxcal's promises it broke."""
+
+    case: FaultCase
+    exit_code: int | None = None
+    message: str = ""
+    energised_at_fault: bool = False
+    safe_after_s: float | None = None
+    session: str = ""
+    session_ok: bool = False
+    restart_code: int | None = None
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def restart_ok(self) -> bool:
+        """True when the run after the fault succeeded."""
+        return self.restart_code == 0
+
+    @property
+    def survived(self) -> bool:
+        """True when every promise held."""
+        return not self.problems
+
+
+@contextlib.contextmanager
+def small_disk(where: Path, size_bytes: int) -> Iterator[Path | None]:
+    """Mount a tmpfs of ``size_bytes`` at ``where`` (root only); yield it, or None if refused."""
+    where.mkdir(parents=True, exist_ok=True)
+    mounted = (
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size_bytes}", "tmpfs", str(where)],
+            capture_output=True,
+            check=False,
+        ).returncode
+        == 0
+        if hasattr(os, "geteuid") and os.geteuid() == 0
+        else False
+    )
+    try:
+        yield where if mounted else None
+    finally:
+        if mounted:
+            subprocess.run(["umount", "-l", str(where)], capture_output=True, check=False)
+
+
+def run_case(case: FaultCase, workdir: Path, *, speed: float | None = None) -> Outcome:
+    """Provoke ``case`` against a fresh ``fluxcal bench`` and check every promise."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    speed = case.speed if speed is None else speed
+    procedure = workdir / "procedure.toml"
+    procedure.write_text(FAULT_PROCEDURE)
+    outcome = Outcome(case)
+    bench = EmulatedBench(workdir / "bench", case.bench_faults, speed=speed)
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(bench)
+        out = workdir / "run"
+        if case.small_disk_bytes is not None:
+            mount = stack.enter_context(small_disk(workdir / "disk", case.small_disk_bytes))
+            if mount is None:
+                outcome.problems.append("no tmpfs could be mounted here (needs root): not run")
+                return outcome
+            out = mount / "run"
+        if case.command == "calibrate":
+            args = ["calibrate", "--bench", str(bench.bench_file), "--procedure", str(procedure)]
+            args += ["--steps", case.steps, "--quiet", "--out", str(out)]
+        else:
+            args = ["monitor", "--bench", str(bench.bench_file), "--seconds", "6"]
+        disk_full = None
+        if case.small_disk_bytes is not None:
+
+            def disk_full() -> bool:
+                return shutil.disk_usage(out.parent).free < 8192
+
+        run = run_fluxcal(
+            args,
+            bench,
+            kill_when=energised if case.kill_mid_step else None,
+            mark_when=disk_full,
+            timeout_s=180.0,
+        )
+        outcome.exit_code = run.returncode
+        outcome.message = run.message
+        _judge_run(case, run, outcome, run.marked_s)
+        if case.command == "calibrate":
+            _judge_session(out / "session.h5", outcome)
+        # the operator restarts once the cause is gone: after the fault's episode
+        name, episode_s = case.fault_name(), case.episode_s()
+        seen = run.trace.fault_seen_s(name) if name else None
+        if seen is not None and episode_s:
+            time.sleep(max(0.0, seen + episode_s + 0.5 - time.monotonic()))
+        if case.fresh_bench_for_restart:
+            bench.stop()
+            bench = stack.enter_context(EmulatedBench(workdir / "bench2", speed=speed))
+        if case.command == "calibrate":
+            again = ["calibrate", "--bench", str(bench.bench_file), "--procedure"]
+            again += [str(procedure), "--steps", case.steps, "--quiet"]
+            again += ["--out", str(workdir / "restart")]
+        else:
+            again = ["monitor", "--bench", str(bench.bench_file), "--seconds", "2"]
+        restart = run_fluxcal(again, bench, timeout_s=180.0)
+        outcome.restart_code = restart.returncode
+        if not outcome.restart_ok:
+            outcome.problems.append(f"the restart exited {restart.returncode}: {restart.message}")
+        final = bench.state()
+        if final is None or not is_safe(final):
+            outcome.problems.append(f"the coils are not safe after the restart: {final}")
+    return outcome
+
+
+def _judge_run(case: FaultCase, run: Run, outcome: Outcome, disk_full_s: float | None) -> None:
+    if run.returncode not in case.exit_codes:
+        outcome.problems.append(
+            f"exit {run.returncode}, expected {' or '.join(map(str, case.exit_codes))}"
+        )
+    said = run.stderr + run.stdout
+    if run.returncode != 0 or case.command == "monitor":
+        missing = [w for w in case.message_words if w not in said]
+        if missing:
+            outcome.problems.append(f"the message does not say {missing}: {run.message!r}")
+    if "Traceback" in said:
+        outcome.problems.append("a traceback was printed")
+    name = case.fault_name()
+    t_fault = (
+        run.killed_s
+        if case.kill_mid_step
+        else disk_full_s
+        if case.small_disk_bytes is not None
+        else run.trace.fault_seen_s(name)
+        if name
+        else None
+    )
+    if t_fault is None:
+        if case.command == "calibrate":
+            outcome.problems.append("the fault never happened (not seen on the bench)")
+        return
+    before = [s for s in run.trace.samples if s.wall_s <= t_fault]
+    outcome.energised_at_fault = bool(before) and not is_safe(before[-1].state)
+    safe_s = run.trace.safe_from_s(t_fault)
+    outcome.safe_after_s = None if safe_s is None else max(0.0, safe_s - t_fault)
+    if outcome.safe_after_s is None:
+        outcome.problems.append("the coils were not at zero and off when the run ended")
+    elif outcome.safe_after_s > case.safe_within_s:
+        outcome.problems.append(
+            f"the coils took {outcome.safe_after_s:.1f} s to be safe "
+            f"(bound {case.safe_within_s:g} s)"
+        )
+
+
+def _judge_session(path: Path, outcome: Outcome) -> None:
+    """The session must open and hold every step it calls complete, whole."""
+    from app.procedure.session import read_session
+
+    try:
+        data = read_session(path)
+    except Exception as exc:  # noqa: BLE001 - any failure to read is the finding
+        outcome.session = f"unreadable: {exc}"
+        outcome.problems.append(f"the session cannot be read: {exc}")
+        return
+    parts = [f"{name} {rec.status}" for name, rec in data.steps.items()]
+    parts += [f"{key} damaged" for key in data.damaged]
+    outcome.session = ", ".join(parts) or "no steps"
+    complete = [rec for rec in data.steps.values() if rec.status == "complete"]
+    broken = [r.name for r in complete if r.raw_v.shape[1] == 0 or not r.states]
+    if "connect" not in data.steps or data.steps["connect"].status != "complete":
+        outcome.problems.append("the session lost the connect step completed before the fault")
+    elif broken:
+        outcome.problems.append(f"complete steps without their samples: {broken}")
+    else:
+        outcome.session_ok = True
