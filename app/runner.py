@@ -172,9 +172,11 @@ def _explain_failure(result: RunResult, session: SessionWriter) -> None:
     """Say on stderr where a failed run stopped, whether the coils are safe, what was kept."""
     stopped = [name for name, rec in result.records.items() if rec.status != "complete"]
     where = f" in the {stopped[-1]} step" if stopped else ""
-    coils = (
-        "the coils were ramped to zero and switched off" if result.coils_safe else COILS_MAYBE_ON
-    )
+    if not result.records:
+        where, done = " before the first step", "the coils were not driven"
+    else:
+        done = "the coils were ramped to zero and switched off"
+    coils = done if result.coils_safe else COILS_MAYBE_ON
     kept = ", ".join(session.completed_steps) or "none"
     print(
         f"fluxcal calibrate: stopped{where}; {coils}; the completed steps ({kept}) are kept in "
