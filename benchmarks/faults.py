@@ -62,13 +62,23 @@ def last_error(text: str) -> str:
 
 def cause_line(outcome: Outcome) -> str:
     """Return the message's last sentence block: the cause and the fix, after the summary."""
-    parts = [p for p in outcome.message.split("fluxcal ") if p.strip()]
-    return ("fluxcal " + parts[-1]) if parts else "(nothing printed)"
+    if outcome.exit_code == 0 and outcome.case.command == "calibrate":
+        return "(none: the calibration completed)"
+    message = outcome.message.replace("[FAIL]", "fluxcal [FAIL]")
+    parts = ["fluxcal " + p.strip() for p in message.split("fluxcal ") if p.strip()]
+    if not parts:
+        return "(nothing printed)"
+    # the sentence about this fault: the last one with the case's first key word
+    key = outcome.case.message_words[0] if outcome.case.message_words else ""
+    about = [p for p in parts if key in p] or parts
+    if outcome.case.kill_mid_step:
+        return " ".join(parts)  # the guardian's report, whole
+    return about[-1].removeprefix("fluxcal [FAIL] ")
 
 
 def seen(outcome: Outcome) -> str:
     code = outcome.exit_code
-    what = {0: "went on, exit 0", 2: "exit 2", 3: "exit 3", 4: "exit 4 (gate failed)"}
+    what = {0: "rode it out, exit 0", 2: "exit 2", 3: "exit 3", 4: "exit 4 (gate failed)"}
     text = what.get(code, "killed (SIGKILL)" if code == -9 else f"exit {code}")
     if outcome.case.command == "monitor":
         return f"monitor {text}"
@@ -80,6 +90,8 @@ def safe(outcome: Outcome) -> str:
         return "**NOT SAFE**" if outcome.problems else "n/a"
     if not outcome.energised_at_fault:
         return "never on"
+    if outcome.exit_code == 0 and outcome.case.command == "calibrate":
+        return f"run went on; off at its end, {outcome.safe_after_s:.1f} s later"
     return f"{outcome.safe_after_s:.2f} s (bound {outcome.case.safe_within_s:g} s)"
 
 

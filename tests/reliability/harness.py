@@ -234,8 +234,10 @@ class Run:
 
     @property
     def message(self) -> str:
-        """Return the command's error message: its stderr lines that start with 'fluxcal'."""
+        """Return what the command said went wrong: its stderr lines that start with 'fluxcal'
+        and the quality gates it reported failed on stdout."""
         lines = [ln for ln in self.stderr.splitlines() if ln.startswith("fluxcal")]
+        lines += [ln.strip() for ln in self.stdout.splitlines() if "[FAIL]" in ln]
         return " ".join(lines) if lines else self.stderr.strip()
 
 
@@ -422,6 +424,7 @@ CASES: tuple[FaultCase, ...] = (
         "late",
         "replies 1.5 s late for 3 s mid reference step",
         bench_faults=("coil-slow@4",),
+        exit_codes=(0, 3),  # the driver's retries may outlast the episode
         message_words=("no reply", "within", "Check that the instrument is on"),
     ),
     FaultCase(
@@ -633,8 +636,11 @@ def _judge_run(case: FaultCase, run: Run, outcome: Outcome, disk_full_s: float |
     outcome.energised_at_fault = bool(before) and not is_safe(before[-1].state)
     safe_s = run.trace.safe_from_s(t_fault)
     outcome.safe_after_s = None if safe_s is None else max(0.0, safe_s - t_fault)
+    went_on = run.returncode == 0 and case.command == "calibrate"
     if outcome.safe_after_s is None:
         outcome.problems.append("the coils were not at zero and off when the run ended")
+    elif went_on:
+        pass  # the run rode the fault out: the coils went off at its normal end
     elif outcome.safe_after_s > case.safe_within_s:
         outcome.problems.append(
             f"the coils took {outcome.safe_after_s:.1f} s to be safe "
