@@ -66,6 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--quiet", action="store_true", help="print only the summary")
+    p.add_argument(
+        "--resume",
+        metavar="SESSION.h5",
+        help="finish an interrupted run: keep its completed steps (its procedure too) and "
+        "measure the rest; --out must be a new folder",
+    )
 
     p = sub.add_parser("analyze", help="recompute the results from a session or CSV files")
     p.add_argument("session", nargs="?", metavar="SESSION.h5")
@@ -186,6 +192,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         out=Path(args.out),
         speed=args.speed,
         quiet=args.quiet,
+        resume=args.resume,
     )
 
 

@@ -115,10 +115,19 @@ def calibrate(
     speed: float | None,
     method: str | None = None,
     quiet: bool = False,
+    resume: str | None = None,
 ) -> int:
     """Run the calibration on a bench and write calibration.json, session.h5, the report and
-    the firmware exports into ``out``; return the exit code."""
-    proc = load_procedure(procedure)
+    the firmware exports into ``out``; return the exit code.
+
+    ``resume``: the session of an interrupted run; its complete steps are kept and its
+    procedure is used (validated as a file's, and checked against this bench's limits).
+    """
+    reuse: dict[str, Any] = {}
+    if resume is not None:
+        proc, reuse = _resumable(Path(resume), out, procedure, steps, method)
+    else:
+        proc = load_procedure(procedure)
     if steps:
         proc = proc.with_steps([s.strip() for s in steps.split(",") if s.strip()])
     if method:
@@ -141,7 +150,9 @@ def calibrate(
     ):
         with SessionWriter(out / "session.h5", session_meta(proc, b.meta())) as session:
             with abort_on_signals(abort):
-                result = Sequence(b, proc, session, on_event=printer, abort=abort).run()
+                result = Sequence(
+                    b, proc, session, on_event=printer, abort=abort, reuse=reuse
+                ).run()
     if result.status == "aborted":
         coils = "coils at zero" if result.coils_safe else COILS_MAYBE_ON
         print(
@@ -163,6 +174,34 @@ def calibrate(
     return code
 
 
+def _resumable(
+    session: Path, out: Path, procedure: str | None, steps: str | None, method: str | None
+) -> tuple[Procedure, dict[str, Any]]:
+    """Return the procedure and the complete steps of an interrupted run's session."""
+    from app.procedure.config import parse_procedure
+
+    if procedure or steps or method:
+        raise ConfigError(
+            "--resume runs the interrupted session's own procedure; drop --procedure, --steps "
+            "and --method (or start a new run without --resume)."
+        )
+    target = out / "session.h5"
+    if target.exists() and target.resolve() == session.resolve():
+        raise ConfigError(
+            f"--out {out} holds the session being resumed; give a new folder for the new run."
+        )
+    data = read_session(session)
+    proc = parse_procedure(data.meta.get("procedure_json", {}), f"{session} (procedure)")
+    kept = {k: v for k, v in data.steps.items() if v.status == "complete" and k != "connect"}
+    kept = {k: v for k, v in kept.items() if k in proc.enabled_steps()}
+    print(
+        f"resuming {session}: keeping {', '.join(kept) or 'no step'}; "
+        f"measuring {', '.join(s for s in proc.enabled_steps() if s not in kept)}",
+        flush=True,
+    )
+    return proc, kept
+
+
 COILS_MAYBE_ON = (
     "THE COILS MAY STILL BE ON: switch the supply's outputs off by hand and check its link"
 )
@@ -178,9 +217,12 @@ def _explain_failure(result: RunResult, session: SessionWriter) -> None:
         done = "the coils were ramped to zero and switched off"
     coils = done if result.coils_safe else COILS_MAYBE_ON
     kept = ", ".join(session.completed_steps) or "none"
+    again = "run the same command again"
+    if set(session.completed_steps) - {"connect"}:
+        again += f" (or add --resume {session.path} and a new --out to keep them)"
     print(
         f"fluxcal calibrate: stopped{where}; {coils}; the completed steps ({kept}) are kept in "
-        f"{session.path}. Fix the cause below, then run the same command again.",
+        f"{session.path}. Fix the cause below, then {again}.",
         file=sys.stderr,
     )
 

@@ -111,6 +111,9 @@ class Sequence:
         on_event: called (from the running thread) with each Event.
         abort: set it from any thread to abort at the next block.
         analyze: turns the records into an Analysis (default: the standard analysis).
+        reuse: complete steps of an earlier session of this procedure to keep instead of
+            measuring them again (``fluxcal calibrate --resume``); connect always runs, as it
+            checks the instruments and measures the zero-field outputs now.
     """
 
     def __init__(
@@ -122,8 +125,10 @@ class Sequence:
         abort: threading.Event | None = None,
         analyze: Callable[[dict[str, StepRecord], Procedure, dict[str, Any]], Analysis]
         | None = None,
+        reuse: dict[str, StepRecord] | None = None,
     ) -> None:
         self.bench = bench
+        self._reuse = {k: v for k, v in (reuse or {}).items() if k != "connect"}
         self.procedure = procedure
         self.session = session
         self.abort = abort or threading.Event()
@@ -146,7 +151,10 @@ class Sequence:
             self._configure_daq()
             for index, step in enumerate(self._steps):
                 self._emit(StepStarted(step, index, len(self._steps)))
-                getattr(self, f"_step_{step}")()
+                if step in self._reuse:
+                    self._keep(self._reuse[step])
+                else:
+                    getattr(self, f"_step_{step}")()
                 self._done_s += self._planned[step]
             self._log("info", "all steps recorded; analysing")
             analysis = self._analyze(self.records, self.procedure, self.bench.meta())
@@ -382,6 +390,18 @@ class Sequence:
             )
             rec.states[-1].site = "earth"
         self._end(rec)
+
+    def _keep(self, record: StepRecord) -> None:
+        """Keep a complete step of an earlier session: into the records and this session."""
+        if record.status != "complete":
+            raise ValueError(f"only a complete step can be kept, not {record.status!r}")
+        self.records[record.name] = record
+        self.session.write_step(record)
+        self._log(
+            "info",
+            f"{record.name}: kept from the earlier session ({record.raw_v.shape[1]} samples)",
+        )
+        self._emit(StepFinished(record.name, "complete"))
 
     # ---------------------------------------------------------------- helpers
     def _orient(self, angle_deg: float, site: str, mount: str) -> None:

@@ -262,6 +262,18 @@ class SessionWriter:
         if record.status == "complete":
             self._completed.append(record.name)
 
+    def write_step(self, record: StepRecord) -> None:
+        """Write a whole step at once (one kept from an earlier session), then flush."""
+        self.begin_step(record)
+        g = self._group
+        n = record.raw_v.shape[1]
+        for name in ("raw_v", "b_t"):
+            g[name].resize((3, n))
+            g[name][:, :] = getattr(record, name)
+        g["t_s"].resize((n,))
+        g["t_s"][:] = record.t_s
+        self.end_step(record)
+
     def write_results(self, calibration: dict[str, Any]) -> None:
         """Store the calibration (the same dict as calibration.json)."""
         self._check()
