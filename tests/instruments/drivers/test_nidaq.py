@@ -196,9 +196,11 @@ def test_injected_overflow_raises_with_the_lost_samples_counted(
 
 
 def test_a_reader_that_lags_behind_the_buffer_loses_counted_samples() -> None:
-    # A paced clock at 200x: sleeping 7 bench-seconds (35 ms) leaves >= 7000 unread samples,
+    # A paced clock at 50x: sleeping 7 bench-seconds (140 ms) leaves >= 7000 unread samples,
     # more than the bench buffer's buffer_s = 5 s holds, so >= 2000 of them are overwritten.
-    bench = VirtualBench(load_scenario(), SimClock(speed=200.0))
+    # (The buffer is then 100 ms of wall time: a loaded machine must not stall the reads
+    # after the resume that long, or they overflow again, as they would on hardware.)
+    bench = VirtualBench(load_scenario(), SimClock(speed=50.0))
     assert bench.scenario.daq.buffer_s == 5.0  # the derivation below depends on it
     srv, _ = serve_nidaqmx(bench)
     daq = NiDaq("Dev1", grpc_address=srv.address, clock=bench.clock)
