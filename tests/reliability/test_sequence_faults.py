@@ -19,10 +19,10 @@ from tests.app.procedure.benches import SHORT, rig
 def test_a_sweep_read_late_still_labels_each_sample_with_its_own_field(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # A paced bench (20 x real time) whose supply sometimes answers 10 ms (0.2 s of bench time)
+    # A paced bench (10 x real time) whose supply sometimes answers 20 ms (0.2 s of bench time)
     # late, as a loaded CPU or a slow link makes it: the reads then lag behind the
     # setpoints, and a sample must still carry the field commanded when it was taken.
-    r = rig(speed=20.0)
+    r = rig(speed=10.0)
     # step the supply, as on a bench without hardware-timed AO (fluxcal bench's NI device)
     monkeypatch.setattr(type(r.bench.daq), "has_ao", property(lambda self: False))
     original = r.bench.coil.set_currents
@@ -32,7 +32,7 @@ def test_a_sweep_read_late_still_labels_each_sample_with_its_own_field(
         original(currents_a, verify=verify)  # applied at once, then a late answer
         calls["n"] += 1
         if not verify and calls["n"] % 25 == 0:
-            time.sleep(0.01)
+            time.sleep(0.02)
 
     r.bench.coil.set_currents = slow  # type: ignore[method-assign]
     procedure = SHORT.with_steps(["reference", "sweep"])
