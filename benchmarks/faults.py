@@ -284,6 +284,20 @@ def document(outcomes: list[Outcome], hostile: list[str], speed: float, took_s: 
         "",
         *hostile,
         "",
+        "## Where the longest times come from",
+        "",
+        "- **Cut-short replies**: each one costs the driver a read timeout (1 s) and then a quiet "
+        "period of one timeout before the next query (a late rest of the line could still "
+        "come), and `safe_off` works through the axes one after the other, so the three BOPs' "
+        "bursts add up. Working on independent links in parallel would divide the time by "
+        "three; the commands themselves reach the supply at once.",
+        "- **DAQ read timeout**: the NI driver's read waits its 10 s timeout before it can tell a "
+        "stalled device from a slow one; the coils hold their (legitimate) reference field "
+        "meanwhile, then go to zero in well under a second.",
+        "- **Link drop**: `safe_off` retries every 0.25 s for up to 10 s of wall time "
+        "(`safe_off_patience_s`), so the coils go to zero as soon as the link is back (3 s "
+        "here).",
+        "",
         "## How the faults are made",
         "",
         "The serial faults act on the emulated links (`instruments/emulators/scpi_servers.py`), "
