@@ -335,7 +335,7 @@ class BenchWorker(QObject):
         if analysis is not None and status == "complete":
             try:
                 self.log.emit("info", f"writing calibration.json, report.html, firmware/ to {out}")
-                write_outputs_in_child(analysis, out)
+                write_outputs_in_child(session_path, out)
                 text = (out / "calibration.json").read_text()
             except (OutputError, OSError) as exc:  # the run's data are safe in the session
                 status, error = "failed", exc

@@ -102,15 +102,7 @@ def test_the_checker_sees_what_it_looks_for() -> None:
     assert offences(ast.parse("loop.exec()\nre.compile('x')\n"), loader=True) == []
 
 
-KNOWN_OFFENCES = {
-    # The GUI hands its Analysis to a child process that renders the report as a pickle in a
-    # private temporary file (mkstemp, mode 0600), and `python -m app.gui.outputs FILE OUT`
-    # unpickles whatever FILE it is given. Not a user file, but a pickle loader all the same:
-    # it should carry the calibration as JSON and the plot arrays as an .npz
-    # (allow_pickle=False). Listed here so that it is seen, and so that fixing it (or any new
-    # offence) makes this test fail until the list is brought up to date.
-    "app/gui/outputs.py": ["import pickle", "pickle.load()"],
-}
+KNOWN_OFFENCES: dict[str, list[str]] = {}  # none: any offence makes this test fail
 
 
 def test_no_pickle_eval_or_shell_anywhere_and_no_subprocess_in_a_loader() -> None:

@@ -10,7 +10,6 @@ import pytest
 
 from app.gui.outputs import OutputError, write_outputs_in_child
 from app.gui.workers import load_session_job
-from app.procedure.analysis import Analysis
 
 
 def test_the_child_writes_what_fluxcal_calibrate_writes(
@@ -18,7 +17,7 @@ def test_the_child_writes_what_fluxcal_calibrate_writes(
 ) -> None:
     loaded = load_session_job(headless_run["session"])
     assert loaded.analysis is not None
-    write_outputs_in_child(loaded.analysis, tmp_path / "out")
+    write_outputs_in_child(Path(headless_run["session"]), tmp_path / "out")
     cal = json.loads((tmp_path / "out" / "calibration.json").read_text())
     assert cal["transfer_matrix_t_per_v"] == loaded.analysis.calibration["transfer_matrix_t_per_v"]
     html = (tmp_path / "out" / "report.html").read_text()
@@ -27,6 +26,7 @@ def test_the_child_writes_what_fluxcal_calibrate_writes(
 
 
 def test_a_failure_in_the_child_names_its_cause(tmp_path: Path) -> None:
-    bad = Analysis({"schema": "fluxcal.calibration/1", "sensor_id": "x"})
-    with pytest.raises(OutputError, match=r"failed: .*transfer_matrix_t_per_v"):
+    bad = tmp_path / "not-a-session.h5"
+    bad.write_text("this is no HDF5 file")
+    with pytest.raises(OutputError, match=r"failed: .*not-a-session\.h5"):
         write_outputs_in_child(bad, tmp_path / "out")
